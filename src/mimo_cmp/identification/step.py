@@ -1,0 +1,209 @@
+"""First-order step-response identification: the paper's method and least squares.
+
+Both fit ``G(s) = K / (T s + 1)`` (optionally with dead time) to the response
+``y(t)`` of one chamber to a step of ``u0`` volts applied at ``t_step``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: Fractions of the final value reached at t = T/2, T and 2T by a first-order response.
+PAPER_FRACTIONS = (1.0 - np.exp(-0.5), 1.0 - np.exp(-1.0), 1.0 - np.exp(-2.0))
+PAPER_MULTIPLES = (0.5, 1.0, 2.0)
+
+
+@dataclass(frozen=True)
+class StepFit:
+    """A first-order model fitted to a step response.
+
+    Attributes
+    ----------
+    K : float, kPa/V
+        Static gain.
+    T : float, s
+        Time constant.
+    theta : float, s
+        Dead time (0 unless fitted).
+    r2 : float
+        Coefficient of determination of the model on the data (1 is perfect).
+    nrmse_fit : float, %
+        ``100 (1 - ||y - y_model|| / ||y - mean(y)||)`` (100 is perfect).
+    method : str
+    details : dict
+        Method-specific extras (the three T readings, confidence intervals).
+    """
+
+    K: float
+    T: float
+    theta: float = 0.0
+    r2: float = float("nan")
+    nrmse_fit: float = float("nan")
+    method: str = ""
+    details: dict = field(default_factory=dict)
+
+    def predict(self, t, u0, *, t_step=0.0, y0=0.0):
+        """Model response, kPa, at times ``t`` (s) to a step of ``u0`` V."""
+        t = np.asarray(t, dtype=float)
+        tau = np.maximum(t - t_step - self.theta, 0.0)
+        return y0 + self.K * u0 * (1.0 - np.exp(-tau / self.T))
+
+
+def _check(t, y, u0, t_step, min_points=20):
+    t = np.asarray(t, dtype=float).reshape(-1)
+    y = np.asarray(y, dtype=float).reshape(-1)
+    if t.shape != y.shape:
+        raise ValueError(f"t and y must have the same length, got {t.size} and {y.size}")
+    if t.size < min_points:
+        raise ValueError(f"too few samples for a fit ({t.size} < {min_points})")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(y))):
+        raise ValueError("t or y contains NaN or inf: refusing to fit")
+    if np.any(np.diff(t) <= 0):
+        raise ValueError("t must increase strictly")
+    u0 = float(u0)
+    if not np.isfinite(u0) or u0 == 0:
+        raise ValueError(f"the step amplitude u0 must be finite and non-zero, got {u0}")
+    if not t[0] <= t_step < t[-1]:
+        raise ValueError(f"t_step {t_step} s lies outside the data [{t[0]}, {t[-1]}] s")
+    return t, y, u0
+
+
+def _baseline_and_final(t, y, t_step, tail):
+    pre = y[t < t_step]
+    y0 = float(np.mean(pre)) if pre.size else float(y[0])
+    n_tail = max(3, int(round(tail * np.sum(t >= t_step))))
+    final = float(np.mean(y[-n_tail:]))
+    return y0, final, n_tail
+
+
+def _quality(y, y_model):
+    res = y - y_model
+    ss = np.sum((y - np.mean(y)) ** 2)
+    r2 = 1.0 - np.sum(res**2) / ss
+    fit = 100.0 * (1.0 - np.sqrt(np.sum(res**2)) / np.sqrt(ss))
+    return float(r2), float(fit)
+
+
+def _validate_response(t, y, t_step, y0, final, n_tail, saturation):
+    post = y[t >= t_step]
+    noise = np.std(y[-n_tail:])
+    step = final - y0
+    if abs(step) <= max(5.0 * noise, 1e-9):
+        raise ValueError(f"no step visible in the data: change {step:.4g} vs noise {noise:.3g}")
+    # the response must have settled: the last part may not still be moving
+    half = max(2, n_tail // 2)
+    drift = abs(np.mean(y[-half:]) - np.mean(y[-n_tail:-half]))
+    if drift > 0.02 * abs(step) + 3 * noise:
+        raise ValueError("the response has not settled by the end of the data: record longer")
+    if saturation is not None:
+        lo, hi = saturation
+        at_lim = np.mean((post <= lo) | (post >= hi))
+        if at_lim > 0.05:
+            raise ValueError("the response is saturated at the sensor range: a fit would be wrong")
+
+
+def paper_method(t, y, u0, *, t_step=0.0, tail=0.1, saturation=None):
+    """The paper's identification (its Eqs. (3)-(6)).
+
+    ``K = (p(inf) - p(0)) / u0``; ``T`` is read where the response reaches
+    ``1 - e^-1/2``, ``1 - e^-1`` and ``1 - e^-2`` of its change (that is at
+    ``T/2``, ``T``, ``2T``), and the three readings are averaged. Crossing
+    instants are interpolated linearly between samples.
+
+    Parameters
+    ----------
+    t : (n,) array_like, s
+    y : (n,) array_like, kPa
+        Response of the chamber pressure.
+    u0 : float, V
+        Step amplitude of the command.
+    t_step : float, s
+        Instant of the step.
+    tail : float
+        Fraction of the post-step data averaged as ``p(inf)``.
+    saturation : (float, float), optional
+        Sensor range (kPa); data stuck at it are refused.
+
+    Returns
+    -------
+    StepFit
+
+    Raises
+    ------
+    ValueError
+        No step, too short, not settled, saturated, or NaN data.
+    """
+    t, y, u0 = _check(t, y, u0, t_step)
+    y0, final, n_tail = _baseline_and_final(t, y, t_step, tail)
+    _validate_response(t, y, t_step, y0, final, n_tail, saturation)
+    tt = t[t >= t_step] - t_step
+    frac = (y[t >= t_step] - y0) / (final - y0)
+    readings = []
+    for f, m in zip(PAPER_FRACTIONS, PAPER_MULTIPLES):
+        above = np.nonzero(frac >= f)[0]
+        if above.size == 0 or above[0] == 0:
+            raise ValueError(f"the response never crosses {f:.3f} of its change (or starts above it)")
+        i = above[0]
+        t_cross = tt[i - 1] + (f - frac[i - 1]) * (tt[i] - tt[i - 1]) / (frac[i] - frac[i - 1])
+        readings.append(t_cross / m)
+    T = float(np.mean(readings))
+    K = (final - y0) / u0
+    fit = StepFit(K=K, T=T, method="paper T/2,T,2T")
+    r2, nf = _quality(y, fit.predict(t, u0, t_step=t_step, y0=y0))
+    return StepFit(K=K, T=T, r2=r2, nrmse_fit=nf, method="paper T/2,T,2T",
+                   details={"T_readings": readings, "y0": y0, "final": final})
+
+
+def least_squares(t, y, u0, *, t_step=0.0, dead_time=False, tail=0.1, saturation=None, confidence=0.95):
+    """Least-squares first-order (optionally plus dead time) fit with confidence intervals.
+
+    Fits ``y = y0 + K u0 (1 - exp(-(t - t_step - theta) / T))`` to the data
+    after the step (``y0`` is the mean before the step). Confidence intervals
+    come from the Gauss-Newton covariance (Student t quantile).
+
+    Parameters
+    ----------
+    t, y, u0, t_step, tail, saturation
+        As in :func:`paper_method`.
+    dead_time : bool
+        Also fit a dead time ``theta >= 0``.
+    confidence : float
+        Level of the intervals in ``details["ci"]``.
+
+    Returns
+    -------
+    StepFit
+    """
+    from scipy import optimize, stats
+
+    t, y, u0 = _check(t, y, u0, t_step)
+    y0, final, n_tail = _baseline_and_final(t, y, t_step, tail)
+    _validate_response(t, y, t_step, y0, final, n_tail, saturation)
+    start = paper_method(t, y, u0, t_step=t_step, tail=tail)
+    mask = t >= t_step
+    tt, yy = t[mask] - t_step, y[mask]
+
+    def model(tt_, K, T, theta=0.0):
+        return y0 + K * u0 * (1.0 - np.exp(-np.maximum(tt_ - theta, 0.0) / T))
+
+    p0 = [start.K, start.T] + ([0.01 * start.T] if dead_time else [])
+    lower = [-np.inf, 1e-6] + ([0.0] if dead_time else [])
+    upper = [np.inf, np.inf] + ([tt[-1]] if dead_time else [])
+    try:
+        popt, pcov = optimize.curve_fit(model, tt, yy, p0=p0, bounds=(lower, upper), maxfev=5000)
+    except (RuntimeError, optimize.OptimizeWarning) as exc:  # pragma: no cover - depends on data
+        raise ValueError(f"least-squares fit did not converge: {exc}") from exc
+    dof = max(1, yy.size - len(popt))
+    q = stats.t.ppf(0.5 + confidence / 2.0, dof)
+    se = np.sqrt(np.clip(np.diag(pcov), 0, None))
+    names = ["K", "T", "theta"][: len(popt)]
+    ci = {n: (float(v - q * s), float(v + q * s)) for n, v, s in zip(names, popt, se)}
+    K, T = float(popt[0]), float(popt[1])
+    theta = float(popt[2]) if dead_time else 0.0
+    fit = StepFit(K=K, T=T, theta=theta)
+    r2, nf = _quality(y, fit.predict(t, u0, t_step=t_step, y0=y0))
+    return StepFit(K=K, T=T, theta=theta, r2=r2, nrmse_fit=nf,
+                   method="least squares" + (" + dead time" if dead_time else ""),
+                   details={"ci": ci, "confidence": confidence, "y0": y0})

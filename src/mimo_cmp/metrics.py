@@ -1,0 +1,202 @@
+"""Performance metrics: pure functions of a :class:`~mimo_cmp.sim.SimResult`.
+
+All metrics look at one *segment* of a run, from ``t0`` (default: the last
+change of any set pressure, or 0) to ``t1`` (default: the end). They work on
+one run (arrays ``(n, 4)``, result ``(4,)``) and on a batch (``(n, B, 4)``,
+result ``(B, 4)``). Pressures are in kPa, unless a name ends in ``_psi``.
+
+Definitions (written once, here):
+
+response time
+    Time from ``t0`` until the measured pressure enters the band
+    ``|y - r| <= band`` around its final set value and stays in it until
+    ``t1``. Default band 0.02 psi, the paper's accuracy specification: an
+    absolute band, which is why the response time grows with the set
+    pressure as in the paper's Table 1. ``inf`` when the zone never settles.
+    Zones whose set pressure did not move get 0.
+rise time
+    Time from 10 % to 90 % of the set-pressure change (first crossings).
+    ``nan`` for zones that were not stepped.
+overshoot
+    Largest excursion beyond the final set value in the direction of the
+    step, in percent of the step. 0 when there is none; ``nan`` for zones not
+    stepped.
+steady-state error
+    ``|mean(r - y)|`` over the last ``window`` seconds of the segment
+    (measured pressures, so a constant sensor offset would show).
+coupling peak
+    Largest ``|y - r|`` of the zones whose set pressure did not change at
+    ``t0`` (the zones not asked to move), over the segment; ``nan`` for the
+    zones that were stepped.
+IAE / ISE
+    ``int |r - y| dt`` (kPa s) and ``int (r - y)^2 dt`` (kPa^2 s).
+control effort
+    Total variation of the command, ``sum |u_k - u_(k-1)|`` (V): valve travel.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mimo_cmp.units import psi_to_kpa
+
+DEFAULT_BAND_PSI = 0.02
+
+
+def _step_instants(res):
+    r = res.r
+    d = np.any(np.abs(np.diff(r, axis=0)) > 0, axis=tuple(range(1, r.ndim)))
+    return res.t[1:][d]
+
+
+def segment(res, t0=None, t1=None):
+    """Index range ``(i0, i1)`` of the segment ``[t0, t1)``.
+
+    ``t0`` defaults to the last set-pressure change (0 if none), ``t1`` to the end.
+    """
+    if t0 is None:
+        steps = _step_instants(res)
+        t0 = float(steps[-1]) if steps.size else float(res.t[0])
+    t1 = float(res.t[-1]) + res.dt if t1 is None else float(t1)
+    i0 = int(np.searchsorted(res.t, t0 - 1e-9))
+    i1 = int(np.searchsorted(res.t, t1 - 1e-9))
+    if i1 - i0 < 2:
+        raise ValueError(f"segment [{t0}, {t1}) s holds fewer than 2 samples")
+    return i0, i1
+
+
+def _signal(res, which):
+    if which == "measured":
+        return res.y
+    if which == "true":
+        return res.p
+    raise ValueError("signal must be 'measured' or 'true'")
+
+
+def _step_sizes(res, i0):
+    """Set-pressure change at sample ``i0`` (against the sample before)."""
+    before = res.r[i0 - 1] if i0 > 0 else res.p[0]
+    return res.r[i0] - before
+
+
+def response_time(res, *, band_psi=DEFAULT_BAND_PSI, t0=None, t1=None, signal="measured"):
+    """Settling time into an absolute band around the final set value, s.
+
+    Parameters
+    ----------
+    res : SimResult
+    band_psi : float, psi
+        Half-width of the band (default 0.02 psi).
+    t0, t1 : float, s, optional
+        Segment (see :func:`segment`).
+    signal : {"measured", "true"}
+
+    Returns
+    -------
+    (4,) or (B, 4) ndarray, s
+        ``inf`` where the zone does not settle by ``t1``.
+    """
+    if not band_psi > 0:
+        raise ValueError("band_psi must be > 0")
+    i0, i1 = segment(res, t0, t1)
+    y = _signal(res, signal)[i0:i1]
+    r_end = res.r[i1 - 1]
+    outside = np.abs(y - r_end) > psi_to_kpa(band_psi)
+    n = y.shape[0]
+    # index of the last sample outside the band (-1 if none)
+    rev = outside[::-1]
+    any_out = rev.any(axis=0)
+    last_out = np.where(any_out, n - 1 - np.argmax(rev, axis=0), -1)
+    t_seg = res.t[i0:i1] - res.t[i0]
+    tt = np.where(last_out + 1 < n, t_seg[np.minimum(last_out + 1, n - 1)], np.inf)
+    stepped = np.abs(_step_sizes(res, i0)) > 0
+    return np.where(stepped, tt, np.where(any_out, tt, 0.0))
+
+
+def rise_time(res, *, t0=None, t1=None, signal="measured", lo=0.1, hi=0.9):
+    """10-90 % rise time of the stepped zones, s (``nan`` for the others)."""
+    i0, i1 = segment(res, t0, t1)
+    y = _signal(res, signal)[i0:i1]
+    start = res.r[i0 - 1] if i0 > 0 else res.p[0]
+    dr = res.r[i1 - 1] - start
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = (y - start) / dr
+    t_seg = res.t[i0:i1] - res.t[i0]
+
+    def first(mask):
+        hit = mask.any(axis=0)
+        return np.where(hit, t_seg[np.argmax(mask, axis=0)], np.inf)
+
+    out = first(frac >= hi) - first(frac >= lo)
+    return np.where(np.abs(dr) > 0, out, np.nan)
+
+
+def overshoot(res, *, t0=None, t1=None, signal="measured"):
+    """Overshoot beyond the final set value, percent of the step (``nan`` if not stepped)."""
+    i0, i1 = segment(res, t0, t1)
+    y = _signal(res, signal)[i0:i1]
+    start = res.r[i0 - 1] if i0 > 0 else res.p[0]
+    r_end = res.r[i1 - 1]
+    dr = r_end - start
+    sgn = np.sign(dr)
+    beyond = np.max(sgn * (y - r_end), axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pct = 100.0 * np.maximum(beyond, 0.0) / np.abs(dr)
+    return np.where(np.abs(dr) > 0, pct, np.nan)
+
+
+def steady_state_error(res, *, window=1.0, t0=None, t1=None, signal="measured"):
+    """``|mean(r - y)|`` over the last ``window`` s of the segment, kPa."""
+    i0, i1 = segment(res, t0, t1)
+    m = max(2, int(round(window / res.dt)))
+    if m > i1 - i0:
+        raise ValueError(f"window {window} s is longer than the segment")
+    y = _signal(res, signal)[i1 - m:i1]
+    return np.abs(np.mean(res.r[i1 - m:i1] - y, axis=0))
+
+
+def coupling_peak(res, *, t0=None, t1=None, signal="measured"):
+    """Largest ``|y - r|`` of the zones not asked to move at ``t0``, kPa (``nan`` for stepped zones)."""
+    i0, i1 = segment(res, t0, t1)
+    y = _signal(res, signal)[i0:i1]
+    dev = np.max(np.abs(y - res.r[i0:i1]), axis=0)
+    return np.where(np.abs(_step_sizes(res, i0)) > 0, np.nan, dev)
+
+
+def iae(res, *, t0=None, t1=None, signal="measured"):
+    """Integral of absolute error, kPa s."""
+    i0, i1 = segment(res, t0, t1)
+    return np.sum(np.abs(res.r[i0:i1] - _signal(res, signal)[i0:i1]), axis=0) * res.dt
+
+
+def ise(res, *, t0=None, t1=None, signal="measured"):
+    """Integral of squared error, kPa^2 s."""
+    i0, i1 = segment(res, t0, t1)
+    return np.sum((res.r[i0:i1] - _signal(res, signal)[i0:i1]) ** 2, axis=0) * res.dt
+
+
+def control_effort(res, *, t0=None, t1=None):
+    """Total variation of the command over the segment, V."""
+    i0, i1 = segment(res, t0, t1)
+    return np.sum(np.abs(np.diff(res.u[i0:i1], axis=0)), axis=0)
+
+
+def compute_time(res):
+    """Median and maximum controller step time, s (for the whole batch per step)."""
+    if res.step_time is None:
+        raise ValueError("the result holds no step times")
+    return {"median": float(np.median(res.step_time)), "max": float(np.max(res.step_time)),
+            "p99": float(np.percentile(res.step_time, 99))}
+
+
+def summary(res, **kw) -> dict:
+    """All step metrics of one segment, as a dict of arrays (kPa, s, %, V)."""
+    return {
+        "response_time_s": response_time(res, **kw),
+        "rise_time_s": rise_time(res, **kw),
+        "overshoot_pct": overshoot(res, **kw),
+        "sse_kpa": steady_state_error(res, **kw),
+        "coupling_peak_kpa": coupling_peak(res, **kw),
+        "iae_kpa_s": iae(res, **kw),
+        "effort_v": control_effort(res, **{k: v for k, v in kw.items() if k in ("t0", "t1")}),
+    }

@@ -1,0 +1,271 @@
+"""The nonlinear four-chamber head: one set of equations for NumPy and CasADi.
+
+State vector ``x`` (15 entries, kPa and cm^3)::
+
+    x[0:4]    p         chamber pressure, kPa (gauge)          <- the output
+    x[4:8]    p_valve   valve outlet pressure, kPa (gauge)
+    x[8:12]   v_creep   slow membrane creep volume, cm^3
+    x[12:15]  w         volume displaced by the shared walls (1,2), (2,3), (3,4), cm^3
+                        (positive: the wall bulges from the inner into the outer chamber)
+
+Input ``u`` (4 entries, V): the command the valves actually see (after the
+actuator's saturation, D/A quantisation and dead band, see
+:mod:`mimo_cmp.plants.actuators`).
+
+Equations, per chamber ``i`` (PLANT.md), with ``P_i = p_i + p_atm``:
+
+* valve:   ``tau_valve dp_valve/dt = K u - p_valve``
+* flow:    ``q = clip((p_valve - p) / R, -vent_max, fill_max)``  (standard cm^3/s)
+* walls:   ``wall_tau dw/dt = wall_max tanh((p_i - p_j) / wall_psat) - w``
+* creep:   ``creep_tau dv_creep/dt = creep_gain p - v_creep``
+* volume:  ``V_i = V0_i + compliance_i p_i + v_creep_i + w_(i,i+1) - w_(i-1,i)``
+* gas:     ``d(P V)/dt = p_atm q`` (isothermal), i.e.
+  ``dp/dt = (p_atm q - P (dv_creep/dt + dw_net/dt)) / (V + P compliance)``.
+
+:func:`dynamics` is written once against a tiny backend shim, so the
+simulator (NumPy, batched over runs) and the CasADi models (linearisation,
+nonlinear MPC) evaluate literally the same expressions.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from mimo_cmp.plants.params import N_WALLS, N_ZONES, HeadParams
+
+NX = 15
+SL_P = slice(0, 4)
+SL_VALVE = slice(4, 8)
+SL_CREEP = slice(8, 12)
+SL_WALL = slice(12, 15)
+#: the states that are first-order lags towards a target: valve, creep, walls
+SL_LAG = slice(4, 15)
+STATE_NAMES = (
+    [f"p{i}" for i in range(1, 5)]
+    + [f"p_valve{i}" for i in range(1, 5)]
+    + [f"v_creep{i}" for i in range(1, 5)]
+    + [f"w{i}{i + 1}" for i in range(1, 4)]
+)
+#: Units of the states, in the order of :data:`STATE_NAMES`.
+STATE_UNITS = ["kPa"] * 8 + ["cm^3"] * 7
+
+_ZONE_FIELDS = ("volume", "compliance", "resistance", "fill_max", "vent_max", "creep_gain", "valve_gain", "valve_tau")
+_WALL_FIELDS = ("wall_max", "wall_psat")
+_SCALAR_FIELDS = ("creep_tau", "wall_tau", "p_atm")
+
+#: (7, 4) map from (creep volumes, wall volumes) to the volume each chamber
+#: gains: its own creep, + the wall to its outer neighbour, - the wall to its inner one.
+_VOLUME_MAP = np.zeros((N_ZONES + N_WALLS, N_ZONES))
+_VOLUME_MAP[:N_ZONES] = np.eye(N_ZONES)
+for _j in range(N_WALLS):
+    _VOLUME_MAP[N_ZONES + _j, _j] = 1.0
+    _VOLUME_MAP[N_ZONES + _j, _j + 1] = -1.0
+
+
+class _NumpyOps:
+    """NumPy backend: states are ``(..., 15)`` arrays (batch axes first)."""
+
+    tanh = staticmethod(np.tanh)
+
+    @staticmethod
+    def clip(x, lo, hi):
+        return np.minimum(np.maximum(x, lo), hi)
+
+    @staticmethod
+    def part(x, sl):
+        return x[..., sl]
+
+    @staticmethod
+    def cat(parts):
+        return np.concatenate(parts, axis=-1)
+
+    @staticmethod
+    def volume_gain(v):
+        # (..., 7) creep and wall volumes -> (..., 4) volume gained by each chamber
+        return v @ _VOLUME_MAP
+
+
+class _CasadiOps:
+    """CasADi backend: states are ``(15, 1)`` SX/MX/DM column vectors."""
+
+    def __init__(self):
+        import casadi as ca
+
+        self.ca = ca
+        self._map_t = ca.DM(_VOLUME_MAP.T)
+
+    def tanh(self, x):
+        return self.ca.tanh(x)
+
+    def clip(self, x, lo, hi):
+        return self.ca.fmin(self.ca.fmax(x, lo), hi)
+
+    @staticmethod
+    def part(x, sl):
+        return x[sl]
+
+    def cat(self, parts):
+        return self.ca.vertcat(*parts)
+
+    def volume_gain(self, v):
+        return self.ca.mtimes(self._map_t, v)
+
+
+NUMPY = _NumpyOps()
+
+
+def dynamics(x, u, prm, ops=NUMPY):
+    """Right-hand side ``dx/dt = f(x, u)`` of the nonlinear head.
+
+    Parameters
+    ----------
+    x : (..., 15) ndarray or (15, 1) CasADi expression
+        State, see the module docstring (kPa, cm^3).
+    u : (..., 4) ndarray or (4, 1) CasADi expression, V
+        Command seen by the valves (already saturated).
+    prm : namespace
+        Parameters prepared by :func:`prepare` (NumPy, optionally batched)
+        or :func:`casadi_params` (CasADi).
+    ops : backend shim
+        ``NUMPY`` (default) or the object made by :func:`casadi_ops`.
+
+    Returns
+    -------
+    dx : same kind and shape as ``x``, kPa/s and cm^3/s
+    """
+    p = ops.part(x, SL_P)
+    p_valve = ops.part(x, SL_VALVE)
+    lag_states = ops.part(x, SL_LAG)
+
+    # valve, creep and walls are first-order lags towards these targets
+    dp_wall = ops.part(p, slice(0, N_WALLS)) - ops.part(p, slice(1, N_ZONES))
+    target = ops.cat([prm.valve_gain * u, prm.creep_gain * p, prm.wall_max * ops.tanh(dp_wall / prm.wall_psat)])
+    d_lag = (target - lag_states) / prm.lag_tau
+
+    q = ops.clip((p_valve - p) / prm.resistance, -prm.vent_max, prm.fill_max)
+    p_abs = p + prm.p_atm
+    volume = prm.volume + prm.compliance * p + ops.volume_gain(ops.part(x, slice(8, 15)))
+    d_volume_other = ops.volume_gain(ops.part(d_lag, slice(4, 11)))
+    d_p = (prm.p_atm * q - p_abs * d_volume_other) / (volume + p_abs * prm.compliance)
+    return ops.cat([d_p, d_lag])
+
+
+def chamber_volume(x, prm, ops=NUMPY):
+    """Chamber volumes ``V_i``, cm^3, shape ``(..., 4)``."""
+    p = ops.part(x, SL_P)
+    return prm.volume + prm.compliance * p + ops.volume_gain(ops.part(x, slice(8, 15)))
+
+
+def flow(x, prm, ops=NUMPY):
+    """Flow from each valve into its chamber, standard cm^3/s, shape ``(..., 4)``."""
+    p_valve = ops.part(x, SL_VALVE)
+    p = ops.part(x, SL_P)
+    return ops.clip((p_valve - p) / prm.resistance, -prm.vent_max, prm.fill_max)
+
+
+def steady_state(p, prm):
+    """Equilibrium state and valve command that hold chamber pressures ``p``.
+
+    Parameters
+    ----------
+    p : (..., 4) array_like, kPa
+        Chamber gauge pressures.
+    prm : HeadParams or prepared namespace
+
+    Returns
+    -------
+    x : (..., 15) ndarray
+        Equilibrium state (no flow, walls and creep settled).
+    u : (..., 4) ndarray, V
+        Valve command ``p / K`` that holds it.
+    """
+    p = np.asarray(p, dtype=float)
+    if p.shape[-1:] != (N_ZONES,):
+        raise ValueError(f"p must have shape (..., {N_ZONES}), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("p must be finite")
+    w = prm.wall_max * np.tanh((p[..., :-1] - p[..., 1:]) / prm.wall_psat)
+    p_b = np.broadcast_to(p, w.shape[:-1] + (N_ZONES,))
+    x = np.concatenate([p_b, p_b, prm.creep_gain * p_b, w], axis=-1)
+    return x, p_b / prm.valve_gain
+
+
+def _lag_tau(valve_tau, creep_tau, wall_tau):
+    n = valve_tau.shape[:-1]
+    return np.concatenate(
+        [valve_tau, np.broadcast_to(creep_tau, n + (N_ZONES,)), np.broadcast_to(wall_tau, n + (N_WALLS,))], axis=-1
+    )
+
+
+def prepare(params) -> SimpleNamespace:
+    """Parameters in the form :func:`dynamics` evaluates with NumPy.
+
+    Parameters
+    ----------
+    params : HeadParams or sequence of HeadParams (length B)
+
+    Returns
+    -------
+    namespace
+        Same field names as :class:`HeadParams`; for one ``HeadParams``,
+        chamber fields ``(4,)``, wall fields ``(3,)``, floats for scalars; for
+        a sequence, ``(B, 4)``, ``(B, 3)`` and ``(B, 1)``. Plus ``lag_tau``,
+        the time constants of the lag states ``x[4:15]``.
+    """
+    if isinstance(params, SimpleNamespace):
+        return params
+    single = isinstance(params, HeadParams)
+    plist = [params] if single else list(params)
+    if not plist or not all(isinstance(p, HeadParams) for p in plist):
+        raise TypeError("params must be a HeadParams or a non-empty sequence of HeadParams")
+    ns = {}
+    for name in _ZONE_FIELDS + _WALL_FIELDS:
+        arr = np.stack([getattr(p, name) for p in plist])
+        ns[name] = arr[0] if single else arr
+    for name in _SCALAR_FIELDS:
+        arr = np.array([[getattr(p, name)] for p in plist])
+        ns[name] = float(arr[0, 0]) if single else arr
+    ns["lag_tau"] = _lag_tau(ns["valve_tau"], ns["creep_tau"], ns["wall_tau"])
+    return SimpleNamespace(**ns)
+
+
+def casadi_ops():
+    """The CasADi backend shim for :func:`dynamics`."""
+    return _CasadiOps()
+
+
+def casadi_params(prm: HeadParams) -> SimpleNamespace:
+    """Head parameters as CasADi column vectors (numeric)."""
+    import casadi as ca
+
+    ns = {}
+    for name in _ZONE_FIELDS + _WALL_FIELDS:
+        ns[name] = ca.DM(np.asarray(getattr(prm, name)).reshape(-1, 1))
+    for name in _SCALAR_FIELDS:
+        ns[name] = float(getattr(prm, name))
+    ns["lag_tau"] = ca.DM(_lag_tau(np.asarray(prm.valve_tau), prm.creep_tau, prm.wall_tau).reshape(-1, 1))
+    return SimpleNamespace(**ns)
+
+
+def casadi_dynamics(prm: HeadParams, *, symbolic="SX"):
+    """The head's right-hand side as a CasADi ``Function`` ``f(x, u) -> dx``.
+
+    Parameters
+    ----------
+    prm : HeadParams
+    symbolic : {"SX", "MX"}
+
+    Returns
+    -------
+    casadi.Function
+        Inputs ``x`` (15x1, kPa/cm^3) and ``u`` (4x1, V); output ``dx`` (15x1).
+    """
+    import casadi as ca
+
+    sym = {"SX": ca.SX, "MX": ca.MX}[symbolic]
+    x = sym.sym("x", NX)
+    u = sym.sym("u", N_ZONES)
+    dx = dynamics(x, u, casadi_params(prm), casadi_ops())
+    return ca.Function("head_dynamics", [x, u], [dx], ["x", "u"], ["dx"])

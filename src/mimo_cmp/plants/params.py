@@ -1,0 +1,355 @@
+"""Parameters of the polishing head, its valves and its sensors.
+
+Three frozen, validated dataclasses, stored together in one TOML file:
+
+* :class:`HeadParams`: the physics (chambers, shared walls, membrane creep,
+  valve dynamics). Chamber arrays have shape ``(4,)``, wall arrays ``(3,)``
+  (walls between zones (1,2), (2,3), (3,4)).
+* :class:`ActuatorParams`: the D/A converter and the command range of the
+  electro-pneumatic proportional valves.
+* :class:`SensorParams`: the pressure sensors and their A/D converter.
+
+:class:`Plant` bundles the three; ``Plant.default()`` loads the calibrated
+values shipped with the package (written by the ``calibration`` study).
+
+Units: kPa (gauge) for pressures, s, V, cm^3 for volumes and standard cm^3/s
+for flows (gas volume at ``p_atm``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from dataclasses import dataclass, field, fields
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from mimo_cmp.units import P_ATM_KPA
+
+if sys.version_info >= (3, 11):  # pragma: no cover - version switch
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+N_ZONES = 4
+N_WALLS = N_ZONES - 1
+#: Rated command range of the proportional valves, V. A parameter file may
+#: narrow it but never exceed it.
+VALVE_RATED_RANGE_V = (0.0, 10.0)
+
+DEFAULT_PARAMS_FILE = "default_head.toml"
+
+
+def _as_array(name, value, length, *, positive=False, nonnegative=False):
+    arr = np.array(value, dtype=float, copy=True)
+    if arr.ndim == 0:
+        arr = np.full(length, float(arr))
+    if arr.shape != (length,):
+        raise ValueError(f"{name}: expected shape ({length},) or a scalar, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: values must be finite, got {arr.tolist()}")
+    if positive and np.any(arr <= 0):
+        raise ValueError(f"{name}: values must be > 0, got {arr.tolist()}")
+    if nonnegative and np.any(arr < 0):
+        raise ValueError(f"{name}: values must be >= 0, got {arr.tolist()}")
+    arr.setflags(write=False)
+    return arr
+
+
+def _as_scalar(name, value, *, positive=False, nonnegative=False):
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a number, got {value!r}") from None
+    if not np.isfinite(v):
+        raise ValueError(f"{name}: must be finite, got {v}")
+    if positive and v <= 0:
+        raise ValueError(f"{name}: must be > 0, got {v}")
+    if nonnegative and v < 0:
+        raise ValueError(f"{name}: must be >= 0, got {v}")
+    return v
+
+
+class _ParamsMixin:
+    """Shared dict/TOML round trip and array-aware equality."""
+
+    def to_dict(self) -> dict:
+        """Plain-Python dictionary (lists for arrays), suitable for TOML/JSON."""
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = v.tolist() if isinstance(v, np.ndarray) else v
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        """Build from a dictionary, rejecting unknown keys (typos hide bugs)."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"{cls.__name__}: unknown parameter(s) {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**d)
+
+    def replace(self, **changes):
+        """Copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def __eq__(self, other):
+        if type(other) is not type(self):
+            return NotImplemented
+        return all(
+            np.array_equal(getattr(self, f.name), getattr(other, f.name)) for f in fields(self)
+        )
+
+    __hash__ = None
+
+
+@dataclass(frozen=True, eq=False)
+class HeadParams(_ParamsMixin):
+    """Physical parameters of the four-chamber head (the plant's truth).
+
+    Parameters
+    ----------
+    volume : (4,) array, cm^3
+        Chamber volume ``V0_i`` at zero gauge pressure, walls straight.
+    compliance : (4,) array, cm^3/kPa
+        Fast elastic growth of the chamber's own membrane with its gauge
+        pressure.
+    resistance : (4,) array, kPa s / cm^3
+        Linear flow resistance between valve outlet and chamber
+        (``q = (p_valve - p) / R``, ``q`` in standard cm^3/s).
+    fill_max, vent_max : (4,) array, cm^3/s
+        Limits on the fill and vent flow (supply and orifice capacity).
+    creep_gain : (4,) array, cm^3/kPa
+        Amplitude of the slow membrane creep: steady-state extra volume per
+        kPa of gauge pressure.
+    creep_tau : float, s
+        Time constant ``tau_v`` of the creep (paper Eq. (1)).
+    wall_max : (3,) array, cm^3
+        Largest volume a shared wall displaces when it reaches its support.
+    wall_psat : (3,) array, kPa
+        Pressure difference scale of the wall's saturation:
+        ``w_eq = wall_max * tanh((p_i - p_j) / wall_psat)``.
+    wall_tau : float, s
+        Time constant of the fast elastic wall deflection.
+    valve_gain : (4,) array, kPa/V
+        Static gain of the proportional valves.
+    valve_tau : (4,) array, s
+        First-order lag of the valves (0.1 s response time = 3 tau).
+    p_atm : float, kPa (absolute)
+        Ambient pressure.
+    """
+
+    volume: np.ndarray = field(default_factory=lambda: [70.0, 50.0, 40.0, 15.0])
+    compliance: np.ndarray = field(default_factory=lambda: [0.05, 0.04, 0.03, 0.01])
+    resistance: np.ndarray = field(default_factory=lambda: [0.4, 0.5, 0.55, 1.0])
+    fill_max: np.ndarray = field(default_factory=lambda: [60.0, 45.0, 36.0, 14.0])
+    vent_max: np.ndarray = field(default_factory=lambda: [60.0, 45.0, 36.0, 14.0])
+    creep_gain: np.ndarray = field(default_factory=lambda: [0.1, 0.07, 0.056, 0.02])
+    creep_tau: float = 1.0
+    wall_max: np.ndarray = field(default_factory=lambda: [0.5, 1.0, 0.5])
+    wall_psat: np.ndarray = field(default_factory=lambda: [6.0, 6.0, 6.0])
+    wall_tau: float = 0.02
+    valve_gain: np.ndarray = field(default_factory=lambda: [10.0, 10.0, 10.0, 10.0])
+    valve_tau: np.ndarray = field(default_factory=lambda: [0.033, 0.033, 0.033, 0.033])
+    p_atm: float = P_ATM_KPA
+
+    def __post_init__(self):
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen)
+        for name in ("volume", "resistance", "fill_max", "vent_max", "valve_gain", "valve_tau"):
+            set_(name, _as_array(name, getattr(self, name), N_ZONES, positive=True))
+        for name in ("compliance", "creep_gain"):
+            set_(name, _as_array(name, getattr(self, name), N_ZONES, nonnegative=True))
+        set_("wall_max", _as_array("wall_max", self.wall_max, N_WALLS, nonnegative=True))
+        set_("wall_psat", _as_array("wall_psat", self.wall_psat, N_WALLS, positive=True))
+        for name in ("creep_tau", "wall_tau", "p_atm"):
+            set_(name, _as_scalar(name, getattr(self, name), positive=True))
+        # A wall may not displace more than half the smaller neighbour: beyond that
+        # the model (and the real diaphragm) is outside its range.
+        vmin = np.minimum(self.volume[:-1], self.volume[1:])
+        if np.any(self.wall_max >= 0.5 * vmin):
+            raise ValueError(
+                f"wall_max {self.wall_max.tolist()} cm^3 must stay below half the smaller adjacent "
+                f"chamber volume {(0.5 * vmin).tolist()} cm^3"
+            )
+
+    @property
+    def n_zones(self) -> int:
+        """Number of chambers (4)."""
+        return N_ZONES
+
+
+@dataclass(frozen=True, eq=False)
+class ActuatorParams(_ParamsMixin):
+    """D/A converter, command range and minimum response of the valves.
+
+    Parameters
+    ----------
+    u_min, u_max : float, V
+        Command range; must lie inside the valves' rated 0..10 V.
+    dac_bits : int
+        Resolution of the D/A converter over ``[u_min, u_max]``; 0 disables
+        quantisation.
+    deadband : float, V
+        Minimum response: a command change smaller than this does not move the
+        valve (solenoid inertia, spring preload, friction; paper section 4).
+    """
+
+    u_min: float = 0.0
+    u_max: float = 10.0
+    dac_bits: int = 12
+    deadband: float = 0.005
+
+    def __post_init__(self):
+        lo, hi = VALVE_RATED_RANGE_V
+        u_min = _as_scalar("u_min", self.u_min)
+        u_max = _as_scalar("u_max", self.u_max)
+        if not (lo <= u_min < u_max <= hi):
+            raise ValueError(
+                f"valve command range [{u_min}, {u_max}] V must satisfy {lo} <= u_min < u_max <= {hi} V "
+                "(the valves' rated range)"
+            )
+        object.__setattr__(self, "u_min", u_min)
+        object.__setattr__(self, "u_max", u_max)
+        bits = self.dac_bits
+        if isinstance(bits, float) and bits.is_integer():
+            bits = int(bits)
+        if not isinstance(bits, (int, np.integer)) or isinstance(bits, bool) or not 0 <= bits <= 24:
+            raise ValueError(f"dac_bits must be an integer in 0..24, got {self.dac_bits!r}")
+        object.__setattr__(self, "dac_bits", int(bits))
+        db = _as_scalar("deadband", self.deadband, nonnegative=True)
+        if db >= 0.1 * (u_max - u_min):
+            raise ValueError(f"deadband {db} V is implausibly large (>= 10 % of the command range)")
+        object.__setattr__(self, "deadband", db)
+
+
+@dataclass(frozen=True, eq=False)
+class SensorParams(_ParamsMixin):
+    """Pressure sensors and their A/D converter.
+
+    Parameters
+    ----------
+    noise_std : float, kPa
+        Standard deviation of the white measurement noise.
+    adc_bits : int
+        A/D resolution over ``[p_min, p_max]``; 0 disables quantisation.
+    p_min, p_max : float, kPa (gauge)
+        Measuring range; readings are clipped to it.
+    """
+
+    noise_std: float = 0.0138
+    adc_bits: int = 16
+    p_min: float = 0.0
+    p_max: float = 100.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "noise_std", _as_scalar("noise_std", self.noise_std, nonnegative=True))
+        bits = self.adc_bits
+        if isinstance(bits, float) and bits.is_integer():
+            bits = int(bits)
+        if not isinstance(bits, (int, np.integer)) or isinstance(bits, bool) or not 0 <= bits <= 24:
+            raise ValueError(f"adc_bits must be an integer in 0..24, got {self.adc_bits!r}")
+        object.__setattr__(self, "adc_bits", int(bits))
+        p_min = _as_scalar("p_min", self.p_min)
+        p_max = _as_scalar("p_max", self.p_max)
+        if not p_min < p_max:
+            raise ValueError(f"sensor range must have p_min < p_max, got [{p_min}, {p_max}] kPa")
+        object.__setattr__(self, "p_min", p_min)
+        object.__setattr__(self, "p_max", p_max)
+
+
+@dataclass(frozen=True, eq=False)
+class Plant(_ParamsMixin):
+    """The complete plant: head physics, actuators and sensors."""
+
+    head: HeadParams = field(default_factory=HeadParams)
+    actuator: ActuatorParams = field(default_factory=ActuatorParams)
+    sensor: SensorParams = field(default_factory=SensorParams)
+
+    def __post_init__(self):
+        for name, cls in (("head", HeadParams), ("actuator", ActuatorParams), ("sensor", SensorParams)):
+            v = getattr(self, name)
+            if isinstance(v, dict):
+                object.__setattr__(self, name, cls.from_dict(v))
+            elif not isinstance(v, cls):
+                raise TypeError(f"{name} must be a {cls.__name__} or a dict, got {type(v).__name__}")
+
+    def to_dict(self) -> dict:
+        return {"head": self.head.to_dict(), "actuator": self.actuator.to_dict(), "sensor": self.sensor.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        unknown = set(d) - {"head", "actuator", "sensor", "meta"}
+        if unknown:
+            raise ValueError(f"unknown section(s) {sorted(unknown)} in plant parameters")
+        return cls(
+            head=HeadParams.from_dict(d.get("head", {})),
+            actuator=ActuatorParams.from_dict(d.get("actuator", {})),
+            sensor=SensorParams.from_dict(d.get("sensor", {})),
+        )
+
+    def __eq__(self, other):
+        if type(other) is not type(self):
+            return NotImplemented
+        return self.head == other.head and self.actuator == other.actuator and self.sensor == other.sensor
+
+    __hash__ = None
+
+    # --- TOML -----------------------------------------------------------
+    @classmethod
+    def from_toml(cls, path) -> "Plant":
+        """Load from a TOML file with sections ``[head]``, ``[actuator]``, ``[sensor]``.
+
+        A ``[meta]`` section (provenance written by the calibration) is
+        allowed and ignored. Missing keys take the dataclass defaults.
+        """
+        path = Path(path)
+        with path.open("rb") as fh:
+            try:
+                data = tomllib.load(fh)
+            except tomllib.TOMLDecodeError as exc:
+                raise ValueError(f"{path}: not valid TOML ({exc})") from exc
+        try:
+            return cls.from_dict(data)
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"{path}: {exc}") from exc
+
+    def to_toml(self, path, *, meta: dict | None = None) -> None:
+        """Write to a TOML file (floats written with full precision: lossless)."""
+        Path(path).write_text(dumps_toml(self.to_dict(), meta=meta))
+
+    @classmethod
+    def default(cls) -> "Plant":
+        """The calibrated default plant shipped with the package."""
+        ref = resources.files("mimo_cmp.data").joinpath(DEFAULT_PARAMS_FILE)
+        with resources.as_file(ref) as p:
+            return cls.from_toml(p)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return repr(float(v))
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dumps_toml(sections: dict, *, meta: dict | None = None) -> str:
+    """Write a two-level dictionary ``{section: {key: value}}`` as TOML."""
+    lines = []
+    if meta:
+        sections = {"meta": meta, **sections}
+    for sec, d in sections.items():
+        lines.append(f"[{sec}]")
+        for k, v in d.items():
+            lines.append(f"{k} = {_toml_value(v)}")
+        lines.append("")
+    return "\n".join(lines)

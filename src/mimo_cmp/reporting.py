@@ -1,0 +1,192 @@
+"""Study outputs: tables (CSV + Markdown), figures (PNG) and the manifest.
+
+Every study writes into ``OUT/NAME/`` through a :class:`StudyContext`, which
+also records what is needed to trace each number back to one command:
+package version, git commit, Python and library versions, parameters, seeds
+and solver settings (``manifest.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+#: libraries whose versions go into every manifest (if installed)
+TRACKED_LIBRARIES = ("numpy", "scipy", "control", "casadi", "matplotlib", "pandas", "osqp", "cvxpy", "joblib", "dask")
+
+
+def _jsonable(v):
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _jsonable(v.tolist())
+    if isinstance(v, (np.floating, float)):
+        f = float(v)
+        return f if math.isfinite(f) else str(f)
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.bool_,)):
+        return bool(v)
+    if isinstance(v, Path):
+        return str(v)
+    if hasattr(v, "to_dict"):
+        return _jsonable(v.to_dict())
+    return v
+
+
+def git_commit(path=None) -> str | None:
+    """Commit of the git checkout holding ``path`` (default: this package), with ``+dirty`` if modified."""
+    where = Path(path or __file__).resolve().parent
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True, timeout=10)
+        if sha.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=where,
+                               capture_output=True, text=True, timeout=10)
+        return sha.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def library_versions() -> dict:
+    """Installed versions of the libraries in :data:`TRACKED_LIBRARIES` (missing ones left out)."""
+    out = {}
+    for name in TRACKED_LIBRARIES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def markdown_table(df, *, floatfmt="{:.4g}") -> str:
+    """A pandas DataFrame as a GitHub Markdown table (no extra dependency)."""
+    cols = [str(c) for c in df.columns]
+
+    def fmt(v):
+        if isinstance(v, (bool, np.bool_)):
+            return "yes" if v else "no"
+        if isinstance(v, (float, np.floating)):
+            return floatfmt.format(v) if math.isfinite(v) else str(v)
+        return str(v)
+
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    for row in df.itertuples(index=False):
+        lines.append("| " + " | ".join(fmt(v) for v in row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+@dataclass
+class StudyContext:
+    """Where a study writes, and what it records for the manifest.
+
+    Parameters
+    ----------
+    name : str
+        Study name (the subfolder of ``out_root``).
+    out_root : Path
+        Results folder; the study writes into ``out_root / name``.
+    seed : int
+        Base seed of the study.
+    quick : bool
+        Reduced run (fewer points), used by the tests.
+    verbose : bool
+        Print tables and progress.
+    """
+
+    name: str
+    out_root: Path = Path("results")
+    seed: int = 0
+    quick: bool = False
+    verbose: bool = True
+    argv: list = field(default_factory=lambda: list(sys.argv))
+    records: dict = field(default_factory=dict)
+    files: list = field(default_factory=list)
+    _t0: float = field(default_factory=time.perf_counter)
+
+    @property
+    def out_dir(self) -> Path:
+        d = Path(self.out_root) / self.name
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+    def log(self, msg: str = "") -> None:
+        """Print (when verbose)."""
+        if self.verbose:
+            print(msg, flush=True)
+
+    def progress(self, k: int, n: int, what: str = "") -> None:
+        """Report progress ``k`` of ``n`` on one line (when verbose)."""
+        if self.verbose:
+            print(f"\r  [{self.name}] {what} {k}/{n}", end="\n" if k >= n else "", flush=True)
+
+    def record(self, **entries) -> None:
+        """Add entries (parameters, seeds, solver settings) to the manifest."""
+        self.records.update(_jsonable(entries))
+
+    def write_table(self, stem: str, df, *, title: str | None = None, floatfmt="{:.4g}", echo=True) -> Path:
+        """Write ``stem.csv`` (full precision) and ``stem.md``; print the Markdown when verbose."""
+        csv = self.out_dir / f"{stem}.csv"
+        df.to_csv(csv, index=False, float_format="%.10g")
+        md = markdown_table(df, floatfmt=floatfmt)
+        if title:
+            md = f"### {title}\n\n" + md
+        (self.out_dir / f"{stem}.md").write_text(md)
+        self.files += [csv.name, f"{stem}.md"]
+        if echo:
+            self.log(md)
+        return csv
+
+    def save_figure(self, fig, stem: str) -> Path:
+        """Save a matplotlib figure as ``stem.png`` and close it."""
+        import matplotlib.pyplot as plt
+
+        path = self.out_dir / f"{stem}.png"
+        fig.savefig(path, dpi=120, bbox_inches="tight")
+        plt.close(fig)
+        self.files.append(path.name)
+        return path
+
+    def write_text(self, name: str, text: str) -> Path:
+        """Write a text file into the study folder."""
+        path = self.out_dir / name
+        path.write_text(text)
+        self.files.append(name)
+        return path
+
+    def manifest(self) -> dict:
+        """The manifest as a dictionary."""
+        from mimo_cmp import __version__
+
+        return {
+            "study": self.name,
+            "package": "mimo_cmp",
+            "version": __version__,
+            "git_commit": git_commit(),
+            "command": self.argv,
+            "seed": self.seed,
+            "quick": self.quick,
+            "python": sys.version.split()[0],
+            "platform": platform.platform(),
+            "libraries": library_versions(),
+            "parameters": self.records,
+            "files": sorted(set(self.files)),
+            "wall_time_s": round(time.perf_counter() - self._t0, 3),
+        }
+
+    def write_manifest(self) -> Path:
+        """Write ``manifest.json``."""
+        path = self.out_dir / "manifest.json"
+        path.write_text(json.dumps(_jsonable(self.manifest()), indent=2, sort_keys=False) + "\n")
+        return path

@@ -1,0 +1,205 @@
+"""Closed-loop simulation: a digital controller against the continuous nonlinear head.
+
+At every sample ``t_k = k dt``:
+
+1. the sensors read the true pressures (noise, clipping, A/D);
+2. the controller computes ``u_k`` from the reading and the set pressures;
+3. the D/A converter clips and quantises ``u_k``; the valve dead band decides
+   what the valves act on;
+4. the plant is integrated from ``t_k`` to ``t_k + dt`` with that command held
+   (zero-order hold) by ``n_substeps`` classical Runge-Kutta steps.
+
+A batch of runs (different parameter sets and/or noise seeds) is simulated
+in one vectorised call: states have shape ``(B, 15)`` and the controller is
+stepped once per sample for the whole batch, never in a Python loop over runs.
+The default of 4 sub-steps (2.5 ms) keeps the integration error of the
+pressures below 1e-5 kPa against an adaptive reference solver (tested).
+"""
+
+from __future__ import annotations
+
+import time as _time
+from collections.abc import Sequence
+
+import numpy as np
+
+from mimo_cmp.controllers.base import Controller
+from mimo_cmp.plants.actuators import ValveDeadband, measure, saturate_command
+from mimo_cmp.plants.head import SL_P, dynamics, prepare, steady_state
+from mimo_cmp.plants.params import Plant
+from mimo_cmp.sim.result import SimResult
+from mimo_cmp.sim.scenario import Scenario
+
+
+def rk4(x, u, prm, h, n):
+    """Integrate the head ``n`` RK4 steps of ``h`` seconds with ``u`` held.
+
+    Parameters
+    ----------
+    x : (B, 15) ndarray
+    u : (B, 4) ndarray, V
+    prm : namespace from :func:`~mimo_cmp.plants.head.prepare`
+    h : float, s
+    n : int
+
+    Returns
+    -------
+    (B, 15) ndarray
+    """
+    h2 = 0.5 * h
+    h6 = h / 6.0
+    for _ in range(n):
+        k1 = dynamics(x, u, prm)
+        k2 = dynamics(x + h2 * k1, u, prm)
+        k3 = dynamics(x + h2 * k2, u, prm)
+        k4 = dynamics(x + h * k3, u, prm)
+        x = x + h6 * (k1 + 2.0 * (k2 + k3) + k4)
+    return x
+
+
+def _as_list(v, kind):
+    if isinstance(v, kind):
+        return [v], False
+    if isinstance(v, Sequence) and not isinstance(v, str):
+        v = list(v)
+        if not v:
+            raise ValueError("an empty batch cannot be simulated")
+        return v, True
+    raise TypeError(f"expected a {kind.__name__} or a sequence of them, got {type(v).__name__}")
+
+
+def noise_matrix(seeds, n_steps, std):
+    """Sensor noise of a batch, ``(n_steps, B, 4)`` kPa, one generator per seed.
+
+    Run ``b`` draws from ``numpy.random.default_rng(seeds[b])`` only, so a run
+    gets the same noise alone as inside any batch.
+    """
+    out = np.empty((n_steps, len(seeds), 4))
+    for b, s in enumerate(seeds):
+        out[:, b, :] = np.random.default_rng(int(s)).standard_normal((n_steps, 4))
+    return out * std
+
+
+def simulate(plant, controller: Controller, scenario, *, seeds=None,
+             n_substeps: int = 4, record_states: bool = False, progress=None) -> SimResult:
+    """Simulate the closed loop on the nonlinear head.
+
+    Parameters
+    ----------
+    plant : Plant or sequence of Plant
+        The truth. A sequence (length B) simulates a batch; all members must
+        share actuator and sensor parameters (they differ in the head).
+    controller : Controller
+        Stepped with arrays ``(B, 4)``; it is ``reset`` at the start.
+    scenario : Scenario or sequence of Scenario
+        Setpoint schedule, initial pressures and default noise seed. A
+        sequence (same duration and dt) makes a batch.
+    seeds : int or sequence of int, optional
+        Noise seeds per run (default: each scenario's ``seed``). A sequence
+        makes a batch. Batches of plants, scenarios and seeds must have equal
+        lengths, or length 1 (then they are shared by every run).
+    n_substeps : int
+        RK4 steps per sample (default 4: 2.5 ms at dt = 10 ms).
+    record_states : bool
+        Keep the full state trajectory in ``SimResult.x``.
+    progress : callable, optional
+        Called as ``progress(k, n)`` every 100 samples.
+
+    Returns
+    -------
+    SimResult
+        Arrays ``(n, 4)`` for one run, ``(n, B, 4)`` for a batch.
+    """
+    plants, batched_p = _as_list(plant, Plant)
+    scenarios, batched_c = _as_list(scenario, Scenario)
+    if seeds is None:
+        seed_list, batched_s = [sc.seed for sc in scenarios], False
+    elif isinstance(seeds, (int, np.integer)):
+        seed_list, batched_s = [int(seeds)], False
+    else:
+        seed_list, batched_s = [int(s) for s in seeds], True
+        if not seed_list:
+            raise ValueError("an empty batch cannot be simulated")
+    lengths = {len(plants), len(scenarios), len(seed_list)} - {1}
+    if len(lengths) > 1:
+        raise ValueError(
+            f"{len(plants)} plants, {len(scenarios)} scenarios and {len(seed_list)} seeds: "
+            "batch lengths must match or be 1"
+        )
+    B = lengths.pop() if lengths else 1
+    plants = plants * B if len(plants) == 1 else plants
+    scenarios = scenarios * B if len(scenarios) == 1 else scenarios
+    seed_list = seed_list * B if len(seed_list) == 1 else seed_list
+    scenario = scenarios[0]
+    if any(abs(sc.duration - scenario.duration) > 1e-12 or sc.dt != scenario.dt for sc in scenarios):
+        raise ValueError("all scenarios of a batch must have the same duration and dt")
+    act, sen = plants[0].actuator, plants[0].sensor
+    if any(p.actuator != act or p.sensor != sen for p in plants[1:]):
+        raise ValueError("all plants of a batch must share actuator and sensor parameters")
+    if not isinstance(n_substeps, (int, np.integer)) or n_substeps < 1:
+        raise ValueError(f"n_substeps must be a positive integer, got {n_substeps!r}")
+    if abs(controller.dt - scenario.dt) > 1e-12:
+        raise ValueError(f"controller dt {controller.dt} s differs from scenario dt {scenario.dt} s")
+
+    prm = prepare([p.head for p in plants])
+    n = scenario.n_steps
+    t = scenario.time()
+    ref = np.stack([sc.reference(t) for sc in scenarios], axis=1)  # (n, B, 4)
+    x, u0 = steady_state(np.stack([sc.p0 for sc in scenarios]), prm)
+    noise = noise_matrix(seed_list, n, sen.noise_std)
+
+    y_rec = np.empty((n, B, 4))
+    p_rec = np.empty((n, B, 4))
+    u_rec = np.empty((n, B, 4))
+    uv_rec = np.empty((n, B, 4))
+    x_rec = np.empty((n, B, x.shape[-1])) if record_states else None
+    step_time = np.empty(n)
+    status = np.empty(n, dtype=object)
+    fallback = np.zeros(n, dtype=bool)
+
+    u0_da = saturate_command(u0, act)
+    controller.reset(y0=x[:, SL_P].copy(), u0=u0_da.copy())
+    valve = ValveDeadband(act)
+    valve.reset(u0_da)
+    h = scenario.dt / n_substeps
+    for k in range(n):
+        p_true = x[:, SL_P]
+        y = measure(p_true, noise[k], sen)
+        t0 = _time.perf_counter()
+        u = controller.step(y, ref[k])
+        step_time[k] = _time.perf_counter() - t0
+        u = np.asarray(u, dtype=float)
+        if u.shape != (B, 4):
+            raise ValueError(f"{type(controller).__name__}.step returned shape {u.shape}, expected {(B, 4)}")
+        u_valve = valve(saturate_command(u, act))
+        y_rec[k] = y
+        p_rec[k] = p_true
+        u_rec[k] = u
+        uv_rec[k] = u_valve
+        if record_states:
+            x_rec[k] = x
+        info = controller.info
+        if info is not None:
+            status[k] = info.status
+            fallback[k] = bool(info.fallback)
+        else:
+            status[k] = "ok"
+        x = rk4(x, u_valve, prm, h, n_substeps)
+        if not np.all(np.isfinite(x)):
+            raise FloatingPointError(f"plant state became non-finite at t = {t[k]:.3f} s")
+        if progress is not None and k % 100 == 0:
+            progress(k, n)
+
+    single = not (batched_p or batched_s or batched_c)
+    sq = (lambda a: a[:, 0]) if single else (lambda a: a)
+    meta = {
+        "scenario": scenarios[0].to_dict() if single else [sc.to_dict() for sc in scenarios],
+        "controller": {"name": controller.name, **controller.hyperparameters()},
+        "seeds": seed_list if not single else seed_list[0],
+        "n_substeps": int(n_substeps),
+        "dt": scenario.dt,
+    }
+    return SimResult(
+        t=t, y=sq(y_rec), p=sq(p_rec), u=sq(u_rec), u_valve=sq(uv_rec), r=sq(ref),
+        x=None if x_rec is None else sq(x_rec), step_time=step_time, status=status, fallback=fallback, meta=meta,
+    )
