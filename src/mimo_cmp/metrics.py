@@ -127,7 +127,8 @@ def rise_time(res, *, t0=None, t1=None, signal="measured", lo=0.1, hi=0.9):
         hit = mask.any(axis=0)
         return np.where(hit, t_seg[np.argmax(mask, axis=0)], np.inf)
 
-    out = first(frac >= hi) - first(frac >= lo)
+    with np.errstate(invalid="ignore"):
+        out = first(frac >= hi) - first(frac >= lo)
     return np.where(np.abs(dr) > 0, out, np.nan)
 
 

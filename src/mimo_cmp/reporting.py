@@ -29,6 +29,8 @@ def _jsonable(v):
         return {str(k): _jsonable(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
         return [_jsonable(x) for x in v]
+    if isinstance(v, (set, frozenset)):
+        return sorted(_jsonable(x) for x in v)
     if isinstance(v, np.ndarray):
         return _jsonable(v.tolist())
     if isinstance(v, (np.floating, float)):
@@ -47,12 +49,13 @@ def _jsonable(v):
 
 def git_commit(path=None) -> str | None:
     """Commit of the git checkout holding ``path`` (default: this package), with ``+dirty`` if modified."""
-    where = Path(path or __file__).resolve().parent
+    p = Path(path or __file__).resolve()
+    where = p if p.is_dir() else p.parent
     try:
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True, timeout=10)
         if sha.returncode != 0:
             return None
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=where,
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=where,
                                capture_output=True, text=True, timeout=10)
         return sha.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
@@ -127,9 +130,13 @@ class StudyContext:
             print(msg, flush=True)
 
     def progress(self, k: int, n: int, what: str = "") -> None:
-        """Report progress ``k`` of ``n`` on one line (when verbose)."""
-        if self.verbose:
+        """Report progress ``k`` of ``n`` (when verbose): in place on a terminal, every 10 % otherwise."""
+        if not self.verbose:
+            return
+        if sys.stdout.isatty():
             print(f"\r  [{self.name}] {what} {k}/{n}", end="\n" if k >= n else "", flush=True)
+        elif k >= n or k == 1 or (n >= 10 and k % max(1, n // 10) == 0):
+            print(f"  [{self.name}] {what} {k}/{n}", flush=True)
 
     def record(self, **entries) -> None:
         """Add entries (parameters, seeds, solver settings) to the manifest."""

@@ -108,9 +108,9 @@ class Controller(abc.ABC):
             r = np.broadcast_to(r, y.shape) if r.shape == (4,) else r
             if r.shape != y.shape:
                 raise ValueError(f"r must have the shape of y {y.shape}, got {r.shape}")
-        if not np.all(np.isfinite(y)):
+        if not np.isfinite(y).all():
             raise ValueError("measurement y contains NaN or inf")
-        if not np.all(np.isfinite(r)):
+        if not np.isfinite(r).all():
             raise ValueError("reference r contains NaN or inf")
         return y, r
 

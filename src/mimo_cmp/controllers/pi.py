@@ -1,4 +1,4 @@
-"""The paper's integral-separation PI, one loop per chamber.
+r"""The paper's integral-separation PI, one loop per chamber.
 
 Control law per chamber ``i`` at sample ``k`` (pressures in kPa)::
 
@@ -111,6 +111,7 @@ class IntegralSeparationPI(Controller):
         self.separation = float(separation)
         self.separation_abs = float(separation_abs)
         self.valve_gain = float(valve_gain)
+        self._kpki_dt = self.kp * self.ki * self.dt
         self._integ = None
         self._u0 = None
 
@@ -157,8 +158,9 @@ class IntegralSeparationPI(Controller):
         pushes_up = (demand >= hi) & (e > 0)
         pushes_down = (demand <= lo) & (e < 0)
         integrate = near & ~pushes_up & ~pushes_down
-        u = np.clip(demand / self.valve_gain, self.u_min, self.u_max)
+        u = np.minimum(np.maximum(demand / self.valve_gain, self.u_min), self.u_max)
         # the integrator update acts from the next sample on (forward Euler)
-        self._integ = np.where(integrate, np.clip(self._integ + self.kp * self.ki * e * self.dt, lo, hi), self._integ)
+        self._integ = np.where(integrate, np.minimum(np.maximum(self._integ + self._kpki_dt * e, lo), hi),
+                               self._integ)
         self._info = PIStepInfo(saturated=(demand <= lo) | (demand >= hi), integrating=integrate)
         return u

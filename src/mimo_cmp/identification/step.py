@@ -86,17 +86,30 @@ def _quality(y, y_model):
     return float(r2), float(fit)
 
 
+def _noise_level(y):
+    """White-noise standard deviation from first differences (insensitive to slow trends)."""
+    d = np.diff(y)
+    return float(np.median(np.abs(d - np.median(d))) * 1.4826 / np.sqrt(2.0)) if d.size else 0.0
+
+
 def _validate_response(t, y, t_step, y0, final, n_tail, saturation):
     post = y[t >= t_step]
-    noise = np.std(y[-n_tail:])
+    tail = y[-n_tail:]
+    noise = _noise_level(tail)
     step = final - y0
     if abs(step) <= max(5.0 * noise, 1e-9):
         raise ValueError(f"no step visible in the data: change {step:.4g} vs noise {noise:.3g}")
-    # the response must have settled: the last part may not still be moving
-    half = max(2, n_tail // 2)
-    drift = abs(np.mean(y[-half:]) - np.mean(y[-n_tail:-half]))
-    if drift > 0.02 * abs(step) + 3 * noise:
-        raise ValueError("the response has not settled by the end of the data: record longer")
+    # the response must have settled: the tail may not still be moving (a linear trend over
+    # the tail of more than 2 % of the step, beyond what the noise explains, is refused)
+    tt = t[-n_tail:]
+    slope = np.polyfit(tt - tt[0], tail, 1)[0]
+    drift = abs(slope) * (tt[-1] - tt[0])
+    drift_noise = noise * np.sqrt(12.0 / n_tail) * 2.0  # ~2 sigma of the fitted trend over the tail
+    if drift > 0.02 * abs(step) + drift_noise:
+        raise ValueError(
+            f"the response has not settled by the end of the data (drift {drift:.3g} over the last "
+            f"{tt[-1] - tt[0]:.3g} s, step {step:.3g}): record longer"
+        )
     if saturation is not None:
         lo, hi = saturation
         at_lim = np.mean((post <= lo) | (post >= hi))
@@ -159,9 +172,10 @@ def paper_method(t, y, u0, *, t_step=0.0, tail=0.1, saturation=None):
 def least_squares(t, y, u0, *, t_step=0.0, dead_time=False, tail=0.1, saturation=None, confidence=0.95):
     """Least-squares first-order (optionally plus dead time) fit with confidence intervals.
 
-    Fits ``y = y0 + K u0 (1 - exp(-(t - t_step - theta) / T))`` to the data
-    after the step (``y0`` is the mean before the step). Confidence intervals
-    come from the Gauss-Newton covariance (Student t quantile).
+    Fits ``y = y0 + K u0 (1 - exp(-(t - t_step - theta) / T))`` (zero before
+    the step) to all data, with the baseline ``y0`` fitted jointly.
+    Confidence intervals come from the Gauss-Newton covariance (Student t
+    quantile) and include the baseline's uncertainty.
 
     Parameters
     ----------
@@ -182,26 +196,30 @@ def least_squares(t, y, u0, *, t_step=0.0, dead_time=False, tail=0.1, saturation
     y0, final, n_tail = _baseline_and_final(t, y, t_step, tail)
     _validate_response(t, y, t_step, y0, final, n_tail, saturation)
     start = paper_method(t, y, u0, t_step=t_step, tail=tail)
-    mask = t >= t_step
-    tt, yy = t[mask] - t_step, y[mask]
 
-    def model(tt_, K, T, theta=0.0):
-        return y0 + K * u0 * (1.0 - np.exp(-np.maximum(tt_ - theta, 0.0) / T))
+    def model(tt_, y0_, K, T, theta=0.0):
+        return y0_ + K * u0 * (1.0 - np.exp(-np.maximum(tt_ - theta, 0.0) / T))
 
-    p0 = [start.K, start.T] + ([0.01 * start.T] if dead_time else [])
-    lower = [-np.inf, 1e-6] + ([0.0] if dead_time else [])
-    upper = [np.inf, np.inf] + ([tt[-1]] if dead_time else [])
+    # the baseline y0 is fitted jointly (on all data, before and after the step), so that its
+    # uncertainty is part of the covariance and of the intervals
+    tt = t - t_step
+    p0 = [y0, start.K, start.T] + ([0.01 * start.T] if dead_time else [])
+    lower = [-np.inf, -np.inf, 1e-6] + ([0.0] if dead_time else [])
+    upper = [np.inf, np.inf, np.inf] + ([tt[-1]] if dead_time else [])
     try:
-        popt, pcov = optimize.curve_fit(model, tt, yy, p0=p0, bounds=(lower, upper), maxfev=5000)
+        popt, pcov = optimize.curve_fit(model, tt, y, p0=p0, bounds=(lower, upper), maxfev=5000)
     except (RuntimeError, optimize.OptimizeWarning) as exc:  # pragma: no cover - depends on data
         raise ValueError(f"least-squares fit did not converge: {exc}") from exc
-    dof = max(1, yy.size - len(popt))
+    if not np.all(np.isfinite(pcov)):
+        raise ValueError("least-squares fit is not identifiable from these data (singular covariance)")
+    dof = max(1, y.size - len(popt))
     q = stats.t.ppf(0.5 + confidence / 2.0, dof)
     se = np.sqrt(np.clip(np.diag(pcov), 0, None))
-    names = ["K", "T", "theta"][: len(popt)]
+    names = ["y0", "K", "T", "theta"][: len(popt)]
     ci = {n: (float(v - q * s), float(v + q * s)) for n, v, s in zip(names, popt, se)}
-    K, T = float(popt[0]), float(popt[1])
-    theta = float(popt[2]) if dead_time else 0.0
+    y0 = float(popt[0])
+    K, T = float(popt[1]), float(popt[2])
+    theta = float(popt[3]) if dead_time else 0.0
     fit = StepFit(K=K, T=T, theta=theta)
     r2, nf = _quality(y, fit.predict(t, u0, t_step=t_step, y0=y0))
     return StepFit(K=K, T=T, theta=theta, r2=r2, nrmse_fit=nf,

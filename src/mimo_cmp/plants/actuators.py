@@ -37,9 +37,9 @@ def saturate_command(u, act: ActuatorParams):
         If ``u`` contains NaN or infinity (a controller bug must not reach the valves).
     """
     u = np.asarray(u, dtype=float)
-    if not np.all(np.isfinite(u)):
+    if not np.isfinite(u).all():
         raise ValueError("valve command contains NaN or inf")
-    return _quantize(np.clip(u, act.u_min, act.u_max), act.u_min, act.u_max, act.dac_bits)
+    return _quantize(np.minimum(np.maximum(u, act.u_min), act.u_max), act.u_min, act.u_max, act.dac_bits)
 
 
 class ValveDeadband:
@@ -84,4 +84,4 @@ def measure(p, noise, sen: SensorParams):
     (..., 4) ndarray, kPa
         Clipped to the measuring range and quantised by the A/D converter.
     """
-    return _quantize(np.clip(p + noise, sen.p_min, sen.p_max), sen.p_min, sen.p_max, sen.adc_bits)
+    return _quantize(np.minimum(np.maximum(p + noise, sen.p_min), sen.p_max), sen.p_min, sen.p_max, sen.adc_bits)

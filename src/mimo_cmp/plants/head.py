@@ -78,6 +78,16 @@ class _NumpyOps:
         return x[..., sl]
 
     @staticmethod
+    def split(x):
+        # chamber pressures, valve pressures, lag states (valve, creep, walls), volume states (creep, walls)
+        return x[..., 0:4], x[..., 4:8], x[..., 4:15], x[..., 8:15]
+
+    @staticmethod
+    def wall_dp(p):
+        # pressure difference across each shared wall, inner minus outer chamber
+        return p[..., 0:3] - p[..., 1:4]
+
+    @staticmethod
     def cat(parts):
         return np.concatenate(parts, axis=-1)
 
@@ -105,6 +115,14 @@ class _CasadiOps:
     @staticmethod
     def part(x, sl):
         return x[sl]
+
+    @staticmethod
+    def split(x):
+        return x[0:4], x[4:8], x[4:15], x[8:15]
+
+    @staticmethod
+    def wall_dp(p):
+        return p[0:3] - p[1:4]
 
     def cat(self, parts):
         return self.ca.vertcat(*parts)
@@ -135,18 +153,16 @@ def dynamics(x, u, prm, ops=NUMPY):
     -------
     dx : same kind and shape as ``x``, kPa/s and cm^3/s
     """
-    p = ops.part(x, SL_P)
-    p_valve = ops.part(x, SL_VALVE)
-    lag_states = ops.part(x, SL_LAG)
+    p, p_valve, lag_states, volume_states = ops.split(x)
 
     # valve, creep and walls are first-order lags towards these targets
-    dp_wall = ops.part(p, slice(0, N_WALLS)) - ops.part(p, slice(1, N_ZONES))
-    target = ops.cat([prm.valve_gain * u, prm.creep_gain * p, prm.wall_max * ops.tanh(dp_wall / prm.wall_psat)])
+    target = ops.cat([prm.valve_gain * u, prm.creep_gain * p,
+                      prm.wall_max * ops.tanh(ops.wall_dp(p) / prm.wall_psat)])
     d_lag = (target - lag_states) / prm.lag_tau
 
-    q = ops.clip((p_valve - p) / prm.resistance, -prm.vent_max, prm.fill_max)
+    q = ops.clip((p_valve - p) / prm.resistance, prm.neg_vent_max, prm.fill_max)
     p_abs = p + prm.p_atm
-    volume = prm.volume + prm.compliance * p + ops.volume_gain(ops.part(x, slice(8, 15)))
+    volume = prm.volume + prm.compliance * p + ops.volume_gain(volume_states)
     d_volume_other = ops.volume_gain(ops.part(d_lag, slice(4, 11)))
     d_p = (prm.p_atm * q - p_abs * d_volume_other) / (volume + p_abs * prm.compliance)
     return ops.cat([d_p, d_lag])
@@ -211,8 +227,9 @@ def prepare(params) -> SimpleNamespace:
     namespace
         Same field names as :class:`HeadParams`; for one ``HeadParams``,
         chamber fields ``(4,)``, wall fields ``(3,)``, floats for scalars; for
-        a sequence, ``(B, 4)``, ``(B, 3)`` and ``(B, 1)``. Plus ``lag_tau``,
-        the time constants of the lag states ``x[4:15]``.
+        a sequence, ``(B, 4)``, ``(B, 3)`` and ``(B, 1)``. Plus two derived
+        fields: ``lag_tau``, the time constants of the lag states ``x[4:15]``,
+        and ``neg_vent_max``.
     """
     if isinstance(params, SimpleNamespace):
         return params
@@ -228,6 +245,7 @@ def prepare(params) -> SimpleNamespace:
         arr = np.array([[getattr(p, name)] for p in plist])
         ns[name] = float(arr[0, 0]) if single else arr
     ns["lag_tau"] = _lag_tau(ns["valve_tau"], ns["creep_tau"], ns["wall_tau"])
+    ns["neg_vent_max"] = -ns["vent_max"]
     return SimpleNamespace(**ns)
 
 
@@ -246,6 +264,7 @@ def casadi_params(prm: HeadParams) -> SimpleNamespace:
     for name in _SCALAR_FIELDS:
         ns[name] = float(getattr(prm, name))
     ns["lag_tau"] = ca.DM(_lag_tau(np.asarray(prm.valve_tau), prm.creep_tau, prm.wall_tau).reshape(-1, 1))
+    ns["neg_vent_max"] = -ns["vent_max"]
     return SimpleNamespace(**ns)
 
 

@@ -147,10 +147,10 @@ class HeadParams(_ParamsMixin):
     resistance: np.ndarray = field(default_factory=lambda: [0.4, 0.5, 0.55, 1.0])
     fill_max: np.ndarray = field(default_factory=lambda: [60.0, 45.0, 36.0, 14.0])
     vent_max: np.ndarray = field(default_factory=lambda: [60.0, 45.0, 36.0, 14.0])
-    creep_gain: np.ndarray = field(default_factory=lambda: [0.1, 0.07, 0.056, 0.02])
-    creep_tau: float = 1.0
+    creep_gain: np.ndarray = field(default_factory=lambda: [0.5, 0.35, 0.28, 0.1])
+    creep_tau: float = 1.5
     wall_max: np.ndarray = field(default_factory=lambda: [0.5, 1.0, 0.5])
-    wall_psat: np.ndarray = field(default_factory=lambda: [6.0, 6.0, 6.0])
+    wall_psat: np.ndarray = field(default_factory=lambda: [4.5, 4.5, 4.5])
     wall_tau: float = 0.02
     valve_gain: np.ndarray = field(default_factory=lambda: [10.0, 10.0, 10.0, 10.0])
     valve_tau: np.ndarray = field(default_factory=lambda: [0.033, 0.033, 0.033, 0.033])
@@ -236,12 +236,13 @@ class SensorParams(_ParamsMixin):
     adc_bits : int
         A/D resolution over ``[p_min, p_max]``; 0 disables quantisation.
     p_min, p_max : float, kPa (gauge)
-        Measuring range; readings are clipped to it.
+        Measuring range; readings are clipped to it. The range reaches a little
+        below 0 so that noise on a vented chamber is not rectified into a bias.
     """
 
     noise_std: float = 0.0138
     adc_bits: int = 16
-    p_min: float = 0.0
+    p_min: float = -5.0
     p_max: float = 100.0
 
     def __post_init__(self):

@@ -7,13 +7,18 @@ At every sample ``t_k = k dt``:
 3. the D/A converter clips and quantises ``u_k``; the valve dead band decides
    what the valves act on;
 4. the plant is integrated from ``t_k`` to ``t_k + dt`` with that command held
-   (zero-order hold) by ``n_substeps`` classical Runge-Kutta steps.
+   (zero-order hold) by ``n_substeps`` classical Runge-Kutta steps (default
+   2, i.e. 5 ms at dt = 10 ms; the fastest plant mode is about 9 ms).
 
 A batch of runs (different parameter sets and/or noise seeds) is simulated
 in one vectorised call: states have shape ``(B, 15)`` and the controller is
 stepped once per sample for the whole batch, never in a Python loop over runs.
-The default of 4 sub-steps (2.5 ms) keeps the integration error of the
-pressures below 1e-5 kPa against an adaptive reference solver (tested).
+Accuracy of the default (measured against Radau at tol 1e-10, and tested):
+the pressure error stays below about 3e-4 kPa while the flow limits are
+inactive, and below about 1e-2 kPa (0.0015 psi, under the sensor noise of
+0.014 kPa) when random commands slam the valves and the flow clip makes the
+right-hand side non-smooth (RK4 drops to first order at the kink). Use
+``n_substeps=4`` or more for studies of the integrator itself.
 """
 
 from __future__ import annotations
@@ -81,7 +86,7 @@ def noise_matrix(seeds, n_steps, std):
 
 
 def simulate(plant, controller: Controller, scenario, *, seeds=None,
-             n_substeps: int = 4, record_states: bool = False, progress=None) -> SimResult:
+             n_substeps: int = 2, record_states: bool = False, progress=None) -> SimResult:
     """Simulate the closed loop on the nonlinear head.
 
     Parameters
@@ -99,7 +104,7 @@ def simulate(plant, controller: Controller, scenario, *, seeds=None,
         makes a batch. Batches of plants, scenarios and seeds must have equal
         lengths, or length 1 (then they are shared by every run).
     n_substeps : int
-        RK4 steps per sample (default 4: 2.5 ms at dt = 10 ms).
+        RK4 steps per sample (default 2: 5 ms at dt = 10 ms).
     record_states : bool
         Keep the full state trajectory in ``SimResult.x``.
     progress : callable, optional

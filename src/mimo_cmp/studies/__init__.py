@@ -12,6 +12,7 @@ import importlib
 STUDIES = {
     "calibration": "mimo_cmp.studies.calibration",
     "table1": "mimo_cmp.studies.table1",
+    "benchmark": "mimo_cmp.studies.benchmark",
 }
 
 

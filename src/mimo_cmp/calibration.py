@@ -1,0 +1,243 @@
+"""Calibration of the default head to the targets of PLANT.md.
+
+What is fitted, and to what (everything else is a documented assumption in
+:class:`~mimo_cmp.plants.params.HeadParams`):
+
+* the flow resistances ``R_i``: so that the paper's protocol and the paper's
+  identification method return ``T_i`` = 0.30, 0.26, 0.24, 0.16 s (inner loop,
+  a multiplicative fixed-point iteration: ``T`` is nearly proportional to ``R``);
+* the valve lag ``valve_tau`` (bounded to 0.033-0.1 s: the paper's "0.1 s
+  response time" read as the 95 % ... 63 % time) and the fill/vent limit,
+  written as a factor ``c`` on the initial slope of a 20 kPa open-loop step
+  (``fill_max_i = c * 20 kPa / T_i * V_i / p_atm``, bounded to ``c >= 1`` so that
+  the Fig. 9 step stays first order): so that the paper's PI reproduces the
+  response times of Table 1 (outer loop, least squares on log response times).
+
+:func:`evaluate` computes every target row; the ``calibration`` study runs
+:func:`fit` and then :func:`evaluate`, and writes the result as TOML.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mimo_cmp import paper
+from mimo_cmp.controllers.pi import IntegralSeparationPI
+from mimo_cmp.identification.protocol import PROTOCOL, StepExperiment, identify, run_step_experiment
+from mimo_cmp.identification.step import least_squares
+from mimo_cmp.plants.params import HeadParams, Plant
+from mimo_cmp.sim.scenario import Scenario
+from mimo_cmp.sim.simulator import simulate
+from mimo_cmp.units import kpa_to_psi
+
+T_TOL = 0.05
+K_TOL = 0.03
+FIG9_R2_MIN = 0.99
+COUPLING_RATIO_MIN = 5.0
+VALVE_TAU_BOUNDS = (0.033, 0.1)
+FILL_FACTOR_BOUNDS = (1.0, 2.0)
+
+
+@dataclass(frozen=True)
+class Row:
+    """One calibration target: what the paper says, what the model does."""
+
+    target: str
+    paper: str
+    simulated: str
+    tolerance: str
+    ok: bool
+    value: float = float("nan")
+
+
+def with_fill_factor(head: HeadParams, c: float) -> HeadParams:
+    """Fill and vent limits at ``c`` times the initial slope of a 20 kPa step (see module doc)."""
+    rate = c * paper.FIG9_STEP_KPA / np.asarray(paper.TIME_CONSTANTS_S)  # kPa/s
+    q = rate * head.volume / head.p_atm
+    return head.replace(fill_max=q, vent_max=q)
+
+
+def fit_resistances(plant: Plant, *, seed=0, tol=0.002, max_iter=8):
+    """Scale ``R_i`` until the protocol identifies the paper's ``T_i`` (relative ``tol``)."""
+    target = np.asarray(paper.TIME_CONSTANTS_S)
+    for _ in range(max_iter):
+        _, T, _ = identify(plant, seed=seed)
+        err = T / target
+        if np.all(np.abs(err - 1.0) < tol):
+            break
+        plant = plant.replace(head=plant.head.replace(resistance=plant.head.resistance / err))
+    return plant, T
+
+
+def table1_response_times(plant: Plant, *, seed=0):
+    """Simulated Table 1 response times, s, shape (8,)."""
+    from mimo_cmp.studies.table1 import compute
+
+    table, _ = compute(plant, seed=seed)
+    return table["sim_response_s"].to_numpy()
+
+
+def _objective_plant(base: Plant, valve_tau, c, seed):
+    head = with_fill_factor(base.head.replace(valve_tau=np.full(4, valve_tau)), c)
+    plant, _ = fit_resistances(base.replace(head=head), seed=seed)
+    return plant
+
+
+def fit(base: Plant | None = None, *, seed=0, grid=(5, 3), refine=20, progress=None):
+    """Fit ``R``, ``valve_tau`` and the fill factor (see the module docstring).
+
+    Parameters
+    ----------
+    base : Plant, optional
+        Starting point; default ``Plant()`` (the dataclass defaults: the
+        assumptions before calibration).
+    seed : int
+        Noise seed of every experiment (common random numbers).
+    grid : (int, int)
+        Coarse grid over (valve_tau, c) before the local refinement.
+    refine : int
+        Nelder-Mead function evaluations after the grid (0: none).
+    progress : callable, optional
+        ``progress(k, n, what)``.
+
+    Returns
+    -------
+    plant : Plant
+        Calibrated plant.
+    info : dict
+        Fitted values, objective, evaluations.
+    """
+    from scipy import optimize
+
+    base = Plant() if base is None else base
+    paper_rt = np.array([row[2] for row in paper.TABLE1])
+    evals = []
+
+    def cost(v):
+        vt = float(np.clip(v[0], *VALVE_TAU_BOUNDS))
+        c = float(np.clip(v[1], *FILL_FACTOR_BOUNDS))
+        plant = _objective_plant(base, vt, c, seed)
+        rt = table1_response_times(plant, seed=seed)
+        j = float(np.mean(np.log(np.where(np.isfinite(rt), rt, 10.0) / paper_rt) ** 2))
+        evals.append({"valve_tau": vt, "fill_factor": c, "cost": j, "max_rel_err": float(np.max(np.abs(rt / paper_rt - 1)))})
+        if progress is not None:
+            progress(len(evals), n_total, "calibration evaluations")
+        return j
+
+    vts = np.linspace(*VALVE_TAU_BOUNDS, grid[0])
+    cs = np.linspace(*FILL_FACTOR_BOUNDS, grid[1])
+    n_total = len(vts) * len(cs) + refine
+    best = min(((cost((vt, c)), vt, c) for vt in vts for c in cs))
+    x = np.array(best[1:])
+    if refine:
+        step = np.array([(VALVE_TAU_BOUNDS[1] - VALVE_TAU_BOUNDS[0]) / (grid[0] - 1) / 2,
+                         (FILL_FACTOR_BOUNDS[1] - FILL_FACTOR_BOUNDS[0]) / max(grid[1] - 1, 1) / 2])
+        simplex = np.array([x, x + [step[0], 0], x + [0, step[1]]])
+        r = optimize.minimize(cost, x, method="Nelder-Mead",
+                              bounds=[VALVE_TAU_BOUNDS, FILL_FACTOR_BOUNDS],
+                              options={"maxfev": refine, "initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-6})
+        x = r.x if r.fun <= best[0] else x
+    vt, c = float(np.clip(x[0], *VALVE_TAU_BOUNDS)), float(np.clip(x[1], *FILL_FACTOR_BOUNDS))
+    plant = _objective_plant(base, vt, c, seed)
+    best_eval = min(evals, key=lambda e: e["cost"])
+    return plant, {"valve_tau_s": vt, "fill_factor": c, "evaluations": evals, "best": best_eval, "seed": seed}
+
+
+# --- the targets --------------------------------------------------------------------------
+
+def _closed_loop_step(plant, set_after_psi, set_before_psi=(0, 0, 0, 0), *, seed=0, duration=4.0):
+    sc = Scenario.step_psi(before_psi=set_before_psi, after_psi=set_after_psi, duration=duration, seed=seed)
+    return simulate(plant, IntegralSeparationPI.paper_table2(), sc)
+
+
+def coupling_experiments(plant: Plant, *, seed=0):
+    """Neighbour peaks (psi, true pressure) of the paper's Figs. 4-6 experiments, closed loop with the paper's PI.
+
+    Returns a dict with, for each experiment, the peak deviation of each
+    neighbour from its set pressure, and its deviation at the end.
+    """
+    pre = paper.PREINFLATE_PSI
+    cases = {
+        "z1 0.5 psi, neighbours at 0": ((0.5, 0, 0, 0), (0, 0, 0, 0), (2,)),
+        "z1 2 psi, neighbours at 0": ((2.0, 0, 0, 0), (0, 0, 0, 0), (2,)),
+        "z3 0.5 psi, neighbours at 0": ((0, 0, 0.5, 0), (0, 0, 0, 0), (2, 4)),
+        "z3 2 psi, neighbours at 0": ((0, 0, 2.0, 0), (0, 0, 0, 0), (2, 4)),
+        "z1 2 psi, z2 pre-inflated": ((2.0, pre, 0, 0), (0, pre, 0, 0), (2,)),
+        "z3 2 psi, z2 z4 pre-inflated": ((0, pre, 2.0, pre), (0, pre, 0, pre), (2, 4)),
+    }
+    out = {}
+    for name, (after, before, neigh) in cases.items():
+        res = _closed_loop_step(plant, after, before, seed=seed)
+        dev = kpa_to_psi(res.p - res.r)  # true pressure: the peaks, not the sensor noise
+        out[name] = {z: (float(np.max(np.abs(dev[:, z - 1]))), float(np.abs(np.mean(dev[-50:, z - 1]))))
+                     for z in neigh}
+    return out
+
+
+def open_loop_settling(plant: Plant, *, seed=0, band=0.02):
+    """2 % settling time of chamber 1's open-loop step (protocol, 1.5 V), s (true pressure)."""
+    res = run_step_experiment(plant, PROTOCOL[0], duration=10.0, seed=seed)
+    y = res.p[:, 0]
+    y0, fin = y[0], y[-1]
+    outside = np.nonzero(np.abs(y - fin) > band * abs(fin - y0))[0]
+    return float(res.t[outside[-1] + 1] - 0.5) if outside.size else 0.0
+
+
+def evaluate(plant: Plant, *, seed=0):
+    """Every calibration target of PLANT.md as a :class:`Row` (paper, simulated, tolerance, ok)."""
+    from mimo_cmp.studies.table1 import RESPONSE_TOLERANCE, compute
+
+    rows = []
+    K, T, fits = identify(plant, seed=seed)
+    for i in range(4):
+        rows.append(Row(f"K{i + 1} (protocol), kPa/V", f"{paper.K_KPA_PER_V:g}", f"{K[i]:.3f}", f"+-{K_TOL:.0%}",
+                        bool(abs(K[i] / paper.K_KPA_PER_V - 1) <= K_TOL), K[i]))
+    for i in range(4):
+        Tp = paper.TIME_CONSTANTS_S[i]
+        rows.append(Row(f"T{i + 1} (protocol, paper method), s", f"{Tp:g}", f"{T[i]:.4f}", f"+-{T_TOL:.0%}",
+                        bool(abs(T[i] / Tp - 1) <= T_TOL), T[i]))
+    # Fig. 9: 20 kPa step of chamber 1, first-order fit against the simulated curve
+    res9 = run_step_experiment(plant, StepExperiment("chamber 1", (1,), (2,)), u0=paper.FIG9_STEP_KPA / paper.K_KPA_PER_V,
+                               seed=seed)
+    f9 = least_squares(res9.t, res9.y[:, 0], paper.FIG9_STEP_KPA / paper.K_KPA_PER_V, t_step=0.5)
+    rms9 = float(np.sqrt(np.mean((res9.y[:, 0] - f9.predict(res9.t, 2.0, t_step=0.5, y0=f9.details["y0"])) ** 2)))
+    rows.append(Row("Fig. 9: first-order fit of a 20 kPa step (R^2)", "fits closely",
+                    f"R^2 {f9.r2:.4f}, RMS {rms9:.3f} kPa, T {f9.T:.3f} s", f"R^2 >= {FIG9_R2_MIN}",
+                    bool(f9.r2 >= FIG9_R2_MIN), f9.r2))
+    ts = open_loop_settling(plant, seed=seed)
+    rows.append(Row("open-loop 2 % settling, chamber 1, s", f"> {paper.OPEN_LOOP_SETTLING_MIN_S:g}", f"{ts:.2f}",
+                    "> 2 s", bool(ts > paper.OPEN_LOOP_SETTLING_MIN_S), ts))
+    cp = coupling_experiments(plant, seed=seed)
+    a, b = cp["z1 0.5 psi, neighbours at 0"][2], cp["z1 2 psi, neighbours at 0"][2]
+    rows.append(Row("Fig. 4: zone-2 peak grows with zone-1 step, returns", "grows, returns to 0",
+                    f"{a[0]:.4f} -> {b[0]:.4f} psi, end {b[1]:.4f} psi", "peak(2) > peak(0.5), end < 0.005 psi",
+                    bool(b[0] > a[0] and b[1] < 0.005 and a[1] < 0.005), b[0]))
+    z3 = cp["z3 2 psi, neighbours at 0"]
+    rows.append(Row("Fig. 5: zone-3 step couples more than zone-1 step (2 psi)", "larger",
+                    f"z2 {z3[2][0]:.4f}, z4 {z3[4][0]:.4f} vs {b[0]:.4f} psi", "both larger",
+                    bool(z3[2][0] > b[0] and z3[4][0] > b[0]), min(z3[2][0], z3[4][0]) / b[0]))
+    pre1 = cp["z1 2 psi, z2 pre-inflated"][2][0]
+    pre3 = cp["z3 2 psi, z2 z4 pre-inflated"]
+    ratios = [b[0] / pre1, z3[2][0] / pre3[2][0], z3[4][0] / pre3[4][0]]
+    rows.append(Row("Fig. 6: pre-inflated neighbour peak reduction", f">= {COUPLING_RATIO_MIN:g}x (assumption)",
+                    "x".join(f"{r:.1f}" for r in ratios) + " (z1->z2, z3->z2, z3->z4)", f">= {COUPLING_RATIO_MIN:g}x",
+                    bool(min(ratios) >= COUPLING_RATIO_MIN), min(ratios)))
+    table, _ = compute(plant, seed=seed)
+    for _, r in table.iterrows():
+        rows.append(Row(f"Table 1 response time at {r.set_psi:g} psi, s", f"{r.paper_response_s:g}",
+                        f"{r.sim_response_s:.3f} ({r.response_rel_err:+.1%})", f"+-{RESPONSE_TOLERANCE:.0%}",
+                        bool(r.response_ok), r.sim_response_s))
+    for _, r in table.iterrows():
+        rows.append(Row(f"Table 1 steady-state error at {r.set_psi:g} psi, psi", f"{r.paper_sse_psi:g}",
+                        f"{r.sim_sse_psi:.4f}", f"< {paper.SSE_SPEC_PSI:g}", bool(r.sse_ok), r.sim_sse_psi))
+    return rows
+
+
+def rows_to_frame(rows):
+    """Target rows as a DataFrame with columns ``target, paper, simulated, tolerance, ok``."""
+    import pandas as pd
+
+    return pd.DataFrame([{"target": r.target, "paper": r.paper, "simulated": r.simulated,
+                          "tolerance": r.tolerance, "ok": r.ok} for r in rows])

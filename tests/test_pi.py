@@ -1,0 +1,214 @@
+"""The paper's integral-separation PI, exercised directly (no plant)."""
+
+import numpy as np
+import pytest
+
+from mimo_cmp import paper
+from mimo_cmp.controllers.pi import IntegralSeparationPI
+
+# every check below is arithmetic on a few numbers: 1e-12 V covers rounding
+TOL = 1e-12
+
+
+def _ctrl(**kw):
+    return IntegralSeparationPI.paper_table2(**kw)
+
+
+@pytest.mark.parametrize("shape", [(4,), (3, 4)], ids=["single", "batch"])
+@pytest.mark.parametrize("y_kpa", [15.0, 0.0], ids=["unclipped", "clipped"])
+def test_no_integral_action_far_from_set_value(shape, y_kpa):
+    c = _ctrl()
+    c.reset()
+    r = np.full(shape, 20.0)
+    y = np.full(shape, y_kpa)
+    e = r - y
+    assert np.all(np.abs(e) > c.integral_band(r))  # the premise: outside the band
+    expected = np.clip(c.kp * e / c.valve_gain, c.u_min, c.u_max)
+    if y_kpa == 15.0:
+        assert np.all(expected < c.u_max)  # really the unclipped case: Kp e / K = 4..7.5 V
+    else:
+        assert np.all(expected == c.u_max)
+    for _ in range(20):
+        u = c.step(y, r)
+        assert u.shape == shape
+        np.testing.assert_allclose(u, expected, rtol=0, atol=TOL)  # integrator frozen at 0
+        assert not np.any(c.info.integrating)
+
+
+def test_integrator_frozen_not_reset_outside_band():
+    c = _ctrl()
+    c.reset(u0=np.full(4, 2.0))  # integrator holds 20 kPa of demand
+    r = np.full(4, 20.0)
+    y = np.full(4, 17.0)  # e = 3 kPa: outside the band for every chamber except zone 1 (band 3.0 kPa)
+    band = c.integral_band(r)
+    outside = np.abs(r - y) > band
+    assert outside[1:].all()
+    u1 = c.step(y, r)
+    u2 = c.step(y, r)
+    np.testing.assert_allclose(u2[outside], u1[outside], rtol=0, atol=TOL)
+    np.testing.assert_allclose(u1[outside], ((c.kp * 3.0 + 20.0) / c.valve_gain)[outside], rtol=0, atol=TOL)
+
+
+@pytest.mark.parametrize("e_kpa", [0.5, -0.3], ids=["positive", "negative"])
+@pytest.mark.parametrize("shape", [(4,), (3, 4)], ids=["single", "batch"])
+def test_integrator_moves_by_kp_ki_e_dt(shape, e_kpa):
+    c = _ctrl(dt=0.01)
+    c.reset(u0=np.full(shape, 2.0))  # far from both limits
+    r = np.full(shape, 20.0)
+    y = r - e_kpa
+    assert np.all(np.abs(r - y) <= c.integral_band(r))  # the premise: inside the band
+    u = [c.step(y, r) for _ in range(6)]
+    # first sample: bumpless start plus proportional part only
+    np.testing.assert_allclose(u[0], np.broadcast_to(2.0 + c.kp * e_kpa / c.valve_gain, shape), rtol=0, atol=TOL)
+    per_step = np.broadcast_to(c.kp * c.ki * e_kpa * c.dt / c.valve_gain, shape)
+    for a, b in zip(u[:-1], u[1:]):
+        np.testing.assert_allclose(b - a, per_step, rtol=0, atol=TOL)
+    assert np.all(c.info.integrating)
+
+
+def test_integral_band_follows_documented_rule():
+    c = _ctrl(separation=1.35, separation_abs=0.05)
+    r = np.array([20.0, 20.0, 1.0, 0.0])
+    expected = np.maximum(1.35 * np.abs(r) / (1.0 + c.kp), 0.05 * 6.894757293168361)
+    np.testing.assert_allclose(c.integral_band(r), expected, rtol=1e-15)
+    # just inside the band integrates, just outside does not
+    c.reset(u0=np.full(4, 1.0))
+    band = c.integral_band(r)
+    c.step(r - 0.999 * band, r)
+    assert np.all(c.info.integrating)
+    c.step(r - 1.001 * band, r)
+    assert not np.any(c.info.integrating)
+
+
+@pytest.mark.parametrize("side", ["upper", "lower"])
+def test_anti_windup_at_saturation(side):
+    c = _ctrl(dt=0.01)
+    r = np.full(4, 50.0)
+    if side == "upper":
+        i0 = 9.0  # V: integrator at 90 kPa of demand, below the clamp at 100
+        e_push, e_back = 2.0, -0.5
+    else:
+        i0 = 0.5  # V: 5 kPa of demand, above the clamp at 0
+        e_push, e_back = -2.0, 0.2
+    c.reset(u0=np.full(4, i0))
+    limit = c.u_max if side == "upper" else c.u_min
+    for _ in range(50):
+        u = c.step(r - e_push, r)
+        np.testing.assert_array_equal(u, limit)  # saturated ...
+        assert np.all(np.abs(e_push) <= c.integral_band(r))  # ... inside the band
+        assert not np.any(c.info.integrating)  # ... and not integrating
+    # error changes sign: the command leaves the limit at once, from the frozen integrator
+    u = c.step(r - e_back, r)
+    expected = (c.kp * e_back + i0 * c.valve_gain) / c.valve_gain
+    assert np.all((expected > c.u_min) & (expected < c.u_max))
+    np.testing.assert_allclose(u, expected, rtol=0, atol=TOL)
+
+
+@pytest.mark.parametrize("shape", [(4,), (3, 4)], ids=["single", "batch"])
+def test_bumpless_start(shape):
+    rng = np.random.default_rng(3)
+    u0 = rng.uniform(0.5, 9.5, size=shape)
+    c = _ctrl()
+    c.reset(y0=10.0 * u0, u0=u0)
+    y = 10.0 * u0
+    for _ in range(5):
+        u = c.step(y, y)  # y == r: zero error
+        np.testing.assert_allclose(u, u0, rtol=0, atol=TOL)
+
+
+def test_reset_clears_integrator():
+    c = _ctrl()
+    r = np.full(4, 20.0)
+    y = r - 0.5
+    c.reset()
+    first = [c.step(y, r) for _ in range(10)]
+    c.reset()
+    second = [c.step(y, r) for _ in range(10)]
+    np.testing.assert_array_equal(np.array(first), np.array(second))  # reset-then-run reproduces
+    assert not np.allclose(first[0], first[-1])  # the integrator did move in between
+
+
+@pytest.mark.parametrize(
+    "factory, table",
+    [(IntegralSeparationPI.paper_table2, paper.TABLE2), (IntegralSeparationPI.paper_table3, paper.TABLE3)],
+    ids=["table2", "table3"],
+)
+def test_presets_equal_paper_tables(factory, table):
+    c = factory()
+    np.testing.assert_array_equal(c.kp, table["kp"])
+    np.testing.assert_array_equal(c.ki, table["ki"])
+    # the tables as printed in the paper
+    expected = {"TABLE2": ((8, 12, 15, 11), (5, 6, 6, 6)), "TABLE3": ((5, 11, 12, 11), (5, 6, 6, 6))}
+    kp, ki = expected["TABLE2" if table is paper.TABLE2 else "TABLE3"]
+    np.testing.assert_array_equal(c.kp, kp)
+    np.testing.assert_array_equal(c.ki, ki)
+    # overrides keep the gains
+    c2 = factory(dt=0.005)
+    assert c2.dt == 0.005
+    np.testing.assert_array_equal(c2.kp, kp)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"kp": -1.0}, "kp"),
+        ({"kp": 0.0}, "kp"),
+        ({"kp": [8.0, 12.0, 15.0]}, "kp"),
+        ({"ki": [5.0] * 5}, "ki"),
+        ({"ki": -5.0}, "ki"),
+        ({"separation": 1.0}, "separation"),
+        ({"separation": 0.5}, "separation"),
+        ({"separation_abs": -0.1}, "separation_abs"),
+        ({"valve_gain": 0.0}, "valve_gain"),
+        ({"dt": 0.0}, "dt"),
+        ({"dt": -0.01}, "dt"),
+        ({"u_max": 10.5}, "command limits"),
+        ({"u_min": -1.0}, "command limits"),
+    ],
+    ids=["kp-negative", "kp-zero", "kp-length", "ki-length", "ki-negative", "separation-1", "separation-0.5",
+         "separation_abs-negative", "valve_gain-0", "dt-0", "dt-negative", "u_max-10.5", "u_min-negative"],
+)
+def test_bad_hyperparameters_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        IntegralSeparationPI(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "y, r, match",
+    [
+        ([1.0, np.nan, 1.0, 1.0], [1.0] * 4, "measurement"),
+        ([1.0, np.inf, 1.0, 1.0], [1.0] * 4, "measurement"),
+        ([1.0] * 4, [np.nan, 1.0, 1.0, 1.0], "reference"),
+        ([1.0] * 3, [1.0] * 3, "shape"),
+    ],
+    ids=["nan-y", "inf-y", "nan-r", "wrong-shape"],
+)
+def test_bad_step_input_raises(y, r, match):
+    c = _ctrl()
+    c.reset()
+    with pytest.raises(ValueError, match=match):
+        c.step(np.array(y), np.array(r))
+
+
+def test_batch_equals_separate_controllers():
+    rng = np.random.default_rng(7)
+    n, B = 60, 3
+    r = np.repeat(rng.uniform(3.0, 30.0, size=(1, B, 4)), n, axis=0)
+    # errors sweep from far outside the band to inside it (both branches of the switch)
+    decay = np.exp(-np.arange(n) / 10.0)[:, None, None]
+    y = r * (1.0 - decay) + 0.02 * rng.standard_normal((n, B, 4))
+    u0 = rng.uniform(0.0, 3.0, size=(B, 4))
+    batch = _ctrl()
+    batch.reset(u0=u0)
+    singles = [_ctrl() for _ in range(B)]
+    for b, s in enumerate(singles):
+        s.reset(u0=u0[b])
+    integrating_seen = np.zeros(2, dtype=bool)
+    for k in range(n):
+        ub = batch.step(y[k], r[k])
+        assert ub.shape == (B, 4)
+        for b, s in enumerate(singles):
+            # elementwise arithmetic on the same numbers: bit-identical
+            np.testing.assert_array_equal(ub[b], s.step(y[k, b], r[k, b]))
+        integrating_seen |= [batch.info.integrating.any(), (~batch.info.integrating).any()]
+    assert integrating_seen.all()

@@ -1,0 +1,117 @@
+"""Study outputs: Markdown tables, the manifest, the git commit."""
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from mimo_cmp import __version__
+from mimo_cmp.reporting import StudyContext, git_commit, library_versions, markdown_table
+
+
+def _strict_json(text):
+    """Parse JSON, refusing the non-standard NaN / Infinity literals."""
+
+    def refuse(name):
+        raise ValueError(f"invalid JSON constant {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_markdown_table_exact():
+    df = pd.DataFrame({
+        "name": ["x", "y", "z"],
+        "value": [1.23456, np.inf, np.nan],
+        "ok": [True, False, True],
+        "n": [3, 40, 500],
+    })
+    assert markdown_table(df) == (
+        "| name | value | ok | n |\n"
+        "|---|---|---|---|\n"
+        "| x | 1.235 | yes | 3 |\n"
+        "| y | inf | no | 40 |\n"
+        "| z | nan | yes | 500 |\n"
+    )
+
+
+def test_markdown_table_floatfmt_and_empty():
+    df = pd.DataFrame({"a": [0.5, 2.0]})
+    assert markdown_table(df, floatfmt="{:.2f}") == "| a |\n|---|\n| 0.50 |\n| 2.00 |\n"
+    assert markdown_table(pd.DataFrame({"a": [], "b": []})) == "| a | b |\n|---|---|\n"
+
+
+def test_write_table_csv_md_and_title(tmp_path, capsys):
+    ctx = StudyContext("t", out_root=tmp_path, verbose=False)
+    df = pd.DataFrame({"a": [1.0 / 3.0], "b": ["s"]})
+    ctx.write_table("tab", df, title="Title")
+    assert (tmp_path / "t" / "tab.md").read_text() == "### Title\n\n| a | b |\n|---|---|\n| 0.3333 | s |\n"
+    back = pd.read_csv(tmp_path / "t" / "tab.csv")
+    assert back["a"][0] == pytest.approx(1.0 / 3.0, rel=1e-9)  # CSV keeps full precision
+    assert capsys.readouterr().out == ""  # not verbose: nothing printed
+    assert ctx.files == ["tab.csv", "tab.md"]
+
+
+def test_manifest_round_trip_with_numpy_and_inf(tmp_path):
+    ctx = StudyContext("m", out_root=tmp_path, seed=np.int64(5), quick=True, verbose=False, argv=["prog", "x"])
+    ctx.record(
+        f64=np.float64(1.5),
+        f32=np.float32(0.25),
+        i64=np.int64(7),
+        flag=np.bool_(True),
+        arr=np.arange(3),
+        mat=np.eye(2),
+        inf=np.inf,
+        ninf=-np.inf,
+        nan=float("nan"),
+        nested={"a": (np.float64(2.0), [np.inf]), 3: np.int32(4)},
+        path=Path("/some/where"),
+        none=None,
+    )
+    text = ctx.write_manifest().read_text()
+    m = _strict_json(text)  # valid, standard JSON
+    p = m["parameters"]
+    assert p["f64"] == 1.5 and p["f32"] == 0.25 and p["i64"] == 7 and p["flag"] is True
+    assert p["arr"] == [0, 1, 2] and p["mat"] == [[1.0, 0.0], [0.0, 1.0]]
+    assert p["inf"] == "inf" and p["ninf"] == "-inf" and p["nan"] == "nan"
+    assert p["nested"] == {"a": [2.0, ["inf"]], "3": 4}
+    assert p["path"] == "/some/where" and p["none"] is None
+    assert m["seed"] == 5 and m["quick"] is True and m["study"] == "m"
+    assert m["version"] == __version__
+    assert m["command"] == ["prog", "x"]
+    assert "numpy" in m["libraries"]
+    assert m["wall_time_s"] >= 0
+    # writing again gives the same parameters (round trip is stable)
+    assert _strict_json(ctx.write_manifest().read_text())["parameters"] == p
+
+
+def test_library_versions_only_installed():
+    v = library_versions()
+    assert v["numpy"] == np.__version__
+    assert "not_a_real_library" not in v
+
+
+def test_git_commit_none_outside_a_repository(tmp_path, monkeypatch):
+    # make sure git does not find a repository above tmp_path either
+    monkeypatch.setenv("GIT_CEILING_DIRECTORIES", str(tmp_path.parent))
+    (tmp_path / "module.py").write_text("")
+    assert git_commit(tmp_path / "module.py") is None
+
+
+def test_git_commit_none_without_git(tmp_path, monkeypatch):
+    monkeypatch.setenv("PATH", str(tmp_path))  # no git executable on the PATH
+    assert git_commit(tmp_path / "module.py") is None
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="git is not installed")
+def test_git_commit_inside_this_checkout():
+    here = Path(__file__)
+    proc = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here.parent, capture_output=True, text=True)
+    if proc.returncode != 0:
+        pytest.skip("the tests are not in a git checkout")
+    commit = git_commit(here)
+    assert commit is not None
+    assert commit.removesuffix("+dirty") == proc.stdout.strip()
