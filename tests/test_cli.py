@@ -178,7 +178,7 @@ def test_study_script_runs(tmp_path):
                           capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "--batch" in proc.stdout
-    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_sim.py"), "--no-such-option"],
+    proc = subprocess.run([sys.executable, str(REPO / "studies" / "table1.py"), "--no-such-option"],
                           capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert proc.returncode == 2 and "unrecognized arguments" in proc.stderr
 
@@ -197,5 +197,10 @@ def test_benchmark_quick(tmp_path):
     acc = pd.read_csv(out_dir / "benchmark_accuracy.csv")
     assert all(math.isfinite(v) and v >= 0 for v in acc["max_abs_dp_kpa"])
     params = json.loads((out_dir / "manifest.json").read_text())["parameters"]
-    assert params["batch_runs"] == 50 and params["n_substeps"] == 4
+    import inspect
+
+    from mimo_cmp.sim.simulator import simulate
+
+    default_sub = inspect.signature(simulate).parameters["n_substeps"].default
+    assert params["batch_runs"] == 50 and params["n_substeps"] == default_sub
     assert params["baseline_horizon_s"] == {"solve_ivp": 1.0, "python_control": 1.0}

@@ -130,17 +130,10 @@ class OpenLoop(Controller):
     name = "open_loop"
 
     def __init__(self, *, times, commands, dt=0.01, u_min=0.0, u_max=10.0):
+        from mimo_cmp.sim.scenario import check_schedule
+
         super().__init__(dt=dt, u_min=u_min, u_max=u_max)
-        times = np.asarray(times, dtype=float).reshape(-1)
-        commands = np.asarray(commands, dtype=float)
-        if commands.ndim == 1:
-            commands = commands.reshape(1, -1)
-        if commands.shape != (times.size, 4):
-            raise ValueError(f"commands must have shape ({times.size}, 4), got {commands.shape}")
-        if times.size == 0 or times[0] != 0 or np.any(np.diff(times) <= 0):
-            raise ValueError("times must start at 0 and increase strictly")
-        if not (np.all(np.isfinite(commands)) and np.all(np.isfinite(times))):
-            raise ValueError("times and commands must be finite")
+        times, commands = check_schedule(times, commands, "commands")
         self.times = times
         self.commands = commands
         self._k = 0
@@ -151,9 +144,10 @@ class OpenLoop(Controller):
 
     def step(self, y, r):
         y, r = self._check_io(y, r)
-        t = self._k * self.dt
-        i = np.searchsorted(self.times, t + 1e-9 * self.dt, side="right") - 1
-        u = np.clip(np.broadcast_to(self.commands[i], y.shape), self.u_min, self.u_max).copy()
+        from mimo_cmp.sim.scenario import schedule_value
+
+        u = np.clip(np.broadcast_to(schedule_value(self.times, self.commands, self._k * self.dt, self.dt), y.shape),
+                    self.u_min, self.u_max)
         self._k += 1
         sat = (u <= self.u_min) | (u >= self.u_max)
         self._info = StepInfo(saturated=sat)

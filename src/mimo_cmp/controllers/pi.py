@@ -15,9 +15,10 @@ unit as the error (so psi or kPa give the same law), and the valve's nominal
 gain ``K_valve = 10 kPa/V`` (the paper's identified K) turns that demand into
 volts. ``Ki`` is the reset rate ``1/Ti`` of the ideal (ISA) form, in 1/s.
 Two other readings were tried and rejected (``docs/model.md`` has the
-numbers): gains in V/psi in the parallel form leave a proportional offset that
-``Ki = 5`` removes only after 2-4 s, far slower than Table 1; gains in V/psi
-in the ideal form overshoot by 40 % with a loop gain of 11.6.
+numbers, the ``table1`` study recomputes them): gains in V/psi in the parallel
+form leave a proportional offset that ``Ki = 5`` removes only after 2-4 s, far
+slower than Table 1; gains in V/psi in the ideal form (loop gain 11.6) fit the
+response times too but overshoot twice as much (45 % at 0.5 psi).
 
 Switching rule: integral action is off ("P only", the paper's Ki = 0 at the
 beginning of inflation) while ``|e| > eps``, on once ``|e| <= eps``; while off

@@ -72,6 +72,15 @@ def _as_scalar(name, value, *, positive=False, nonnegative=False):
     return v
 
 
+def _as_bits(name, value):
+    bits = value
+    if isinstance(bits, float) and bits.is_integer():
+        bits = int(bits)
+    if not isinstance(bits, (int, np.integer)) or isinstance(bits, bool) or not 0 <= bits <= 24:
+        raise ValueError(f"{name} must be an integer in 0..24, got {value!r}")
+    return int(bits)
+
+
 class _ParamsMixin:
     """Shared dict/TOML round trip and array-aware equality."""
 
@@ -213,12 +222,7 @@ class ActuatorParams(_ParamsMixin):
             )
         object.__setattr__(self, "u_min", u_min)
         object.__setattr__(self, "u_max", u_max)
-        bits = self.dac_bits
-        if isinstance(bits, float) and bits.is_integer():
-            bits = int(bits)
-        if not isinstance(bits, (int, np.integer)) or isinstance(bits, bool) or not 0 <= bits <= 24:
-            raise ValueError(f"dac_bits must be an integer in 0..24, got {self.dac_bits!r}")
-        object.__setattr__(self, "dac_bits", int(bits))
+        object.__setattr__(self, "dac_bits", _as_bits("dac_bits", self.dac_bits))
         db = _as_scalar("deadband", self.deadband, nonnegative=True)
         if db >= 0.1 * (u_max - u_min):
             raise ValueError(f"deadband {db} V is implausibly large (>= 10 % of the command range)")
@@ -247,12 +251,7 @@ class SensorParams(_ParamsMixin):
 
     def __post_init__(self):
         object.__setattr__(self, "noise_std", _as_scalar("noise_std", self.noise_std, nonnegative=True))
-        bits = self.adc_bits
-        if isinstance(bits, float) and bits.is_integer():
-            bits = int(bits)
-        if not isinstance(bits, (int, np.integer)) or isinstance(bits, bool) or not 0 <= bits <= 24:
-            raise ValueError(f"adc_bits must be an integer in 0..24, got {self.adc_bits!r}")
-        object.__setattr__(self, "adc_bits", int(bits))
+        object.__setattr__(self, "adc_bits", _as_bits("adc_bits", self.adc_bits))
         p_min = _as_scalar("p_min", self.p_min)
         p_max = _as_scalar("p_max", self.p_max)
         if not p_min < p_max:

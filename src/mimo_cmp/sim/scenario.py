@@ -9,6 +9,33 @@ import numpy as np
 from mimo_cmp.units import psi_to_kpa
 
 
+def check_schedule(times, values, name):
+    """Validate a piecewise-constant schedule: ``times`` (m,) from 0, increasing; ``values`` (m, 4) finite.
+
+    Returns the two as float arrays (``values`` reshaped to ``(m, 4)``).
+    """
+    times = np.array(times, dtype=float).reshape(-1)
+    values = np.array(values, dtype=float)
+    if values.ndim == 1:
+        values = values.reshape(1, -1)
+    if values.shape != (times.size, 4):
+        raise ValueError(f"{name} must have shape ({times.size}, 4), got {values.shape}")
+    if times.size == 0 or times[0] != 0.0 or np.any(np.diff(times) <= 0):
+        raise ValueError("times must start at 0 and increase strictly")
+    if not (np.isfinite(values).all() and np.isfinite(times).all()):
+        raise ValueError(f"{name} and times must be finite (no NaN)")
+    return times, values
+
+
+def schedule_value(times, values, t, dt):
+    """Value of a piecewise-constant schedule at the instants ``t`` (held from each switching time on).
+
+    A switching time counts from the sample it falls on (up to ``1e-9 dt`` of rounding).
+    """
+    idx = np.searchsorted(times, np.asarray(t, dtype=float) + 1e-9 * dt, side="right") - 1
+    return values[np.clip(idx, 0, None)]
+
+
 @dataclass(frozen=True, eq=False)
 class Scenario:
     """A closed-loop experiment: setpoint schedule, initial pressures, noise seed.
@@ -47,16 +74,7 @@ class Scenario:
             raise ValueError(f"duration must be > 0 s, got {self.duration}")
         if not (np.isfinite(dt) and 0 < dt <= dur):
             raise ValueError(f"dt must be in (0, duration], got {self.dt}")
-        times = np.array(self.times, dtype=float).reshape(-1)
-        sp = np.array(self.setpoints, dtype=float)
-        if sp.ndim == 1:
-            sp = sp.reshape(1, -1)
-        if sp.shape != (times.size, 4):
-            raise ValueError(f"setpoints must have shape ({times.size}, 4), got {sp.shape}")
-        if times.size == 0 or times[0] != 0.0 or np.any(np.diff(times) <= 0):
-            raise ValueError("times must start at 0 and increase strictly")
-        if not (np.all(np.isfinite(sp)) and np.all(np.isfinite(times))):
-            raise ValueError("setpoints and times must be finite (no NaN)")
+        times, sp = check_schedule(self.times, self.setpoints, "setpoints")
         if np.any(sp < 0):
             raise ValueError("set pressures must be >= 0 kPa (gauge): the valves cannot draw vacuum")
         p0 = np.array(self.p0, dtype=float).reshape(-1)
@@ -81,9 +99,7 @@ class Scenario:
 
     def reference(self, t=None) -> np.ndarray:
         """Set pressures at the instants ``t`` (default: the samples), kPa, ``(n, 4)``."""
-        t = self.time() if t is None else np.asarray(t, dtype=float)
-        idx = np.searchsorted(self.times, t + 1e-9 * self.dt, side="right") - 1
-        return self.setpoints[np.clip(idx, 0, None)]
+        return schedule_value(self.times, self.setpoints, self.time() if t is None else t, self.dt)
 
     def with_seed(self, seed: int) -> "Scenario":
         """Same scenario, other noise seed."""

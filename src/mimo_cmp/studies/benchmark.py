@@ -61,8 +61,8 @@ def add_arguments(parser) -> None:
                              "(default 10 s, 1 s with --quick)")
     parser.add_argument("--repeats", type=int, default=3, metavar="K",
                         help="repeats of the short timings, best one kept (default 3)")
-    parser.add_argument("--n-substeps", type=int, default=4, metavar="M",
-                        help="RK4 steps per sample in simulate (default 4)")
+    parser.add_argument("--n-substeps", type=int, default=None, metavar="M",
+                        help="RK4 steps per sample in simulate (default: simulate's default)")
 
 
 def scenario(duration=DURATION_S, seed=0) -> Scenario:
@@ -194,7 +194,9 @@ def run(ctx, args) -> None:
     if args.repeats < 1:
         raise ValueError(f"--repeats must be >= 1, got {args.repeats}")
     repeats = args.repeats if not quick else min(args.repeats, 2)
-    n_sub = args.n_substeps
+    import inspect
+
+    n_sub = args.n_substeps or inspect.signature(simulate).parameters["n_substeps"].default
 
     plant = Plant.default()
     controller = IntegralSeparationPI.paper_table2()

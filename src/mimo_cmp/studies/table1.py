@@ -90,6 +90,42 @@ def compute(plant: Plant | None = None, *, seed=0, controller=None):
     return table, res
 
 
+def gain_readings():
+    """The paper's chamber gains (Kp 8, Ki 5 and Table 2) under three readings of their units.
+
+    The paper does not say in which units its gains act. Each reading is an
+    exact re-parametrisation of :class:`IntegralSeparationPI` (dimensionless
+    ideal form): with ``s = K_valve / (1 psi in kPa) = 1.4504`` (volts per psi
+    seen by the plant, times V per psi),
+
+    * ``dimensionless, ideal`` (chosen): ``u = Kp (e + Ki int e) / K_valve``;
+    * ``V/psi, ideal``: ``u = Kp (e_psi + Ki int e_psi)``, i.e. ``Kp' = s Kp``;
+    * ``V/psi, parallel``: ``u = Kp e_psi + Ki int e_psi``, i.e. ``Kp' = s Kp``, ``Ki' = Ki / Kp``.
+    """
+    from mimo_cmp.units import KPA_PER_PSI
+
+    s = paper.K_KPA_PER_V / KPA_PER_PSI
+    kp = np.asarray(paper.TABLE2["kp"])
+    ki = np.asarray(paper.TABLE2["ki"])
+    return {
+        "dimensionless, ideal (chosen)": IntegralSeparationPI(kp=kp, ki=ki),
+        "V/psi, ideal": IntegralSeparationPI(kp=s * kp, ki=ki),
+        "V/psi, parallel": IntegralSeparationPI(kp=s * kp, ki=ki / kp),
+    }
+
+
+def compare_gain_readings(plant, *, seed=0):
+    """Response time and overshoot of Table 1 under each reading of :func:`gain_readings`."""
+    import pandas as pd
+
+    cols = {"set_psi": [row[0] for row in paper.TABLE1], "paper_response_s": [row[2] for row in paper.TABLE1]}
+    for name, ctrl in gain_readings().items():
+        t, _ = compute(plant, seed=seed, controller=ctrl)
+        cols[f"{name}: response_s"] = t["sim_response_s"].to_numpy()
+        cols[f"{name}: overshoot_pct"] = t["sim_overshoot_pct"].to_numpy()
+    return pd.DataFrame(cols)
+
+
 def plot(res, table):
     """Chamber 1 responses of the eight rows (psi), with the +-0.02 psi bands."""
     import matplotlib.pyplot as plt
@@ -131,3 +167,6 @@ def run(ctx, args):
             f"max |relative error| {np.max(np.abs(table['response_rel_err'])):.1%}; "
             f"steady-state error < {paper.SSE_SPEC_PSI} psi: {int(table['sse_ok'].sum())}/{len(table)} rows")
     ctx.save_figure(plot(res, table), "table1_responses")
+    readings = compare_gain_readings(plant, seed=ctx.seed)
+    ctx.write_table("gain_readings", readings, title="Why the gains are read as dimensionless (ideal form): "
+                    "Table 1 response times under three readings of the paper's gain units", echo=ctx.verbose)

@@ -1,0 +1,198 @@
+"""Frequency responses of every kind of system the analysis accepts.
+
+One entry point, :func:`as_frequency_response`, turns a static gain matrix, an
+already evaluated frequency response, a :class:`~mimo_cmp.plants.linear.LinearModel`
+or a python-control LTI system into one complex array ``(n_omega, p, m)``
+(frequency-major, like every time series in the package). All analysis
+functions go through it, so a system is evaluated in one way only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["as_frequency_response"]
+
+
+def _omega(omega, *, name="omega") -> np.ndarray:
+    """Validate angular frequencies: real, finite, >= 0, scalar or 1-D -> (n,) float."""
+    w = np.asarray(omega)
+    if w.dtype == object or not np.issubdtype(w.dtype, np.number) or np.iscomplexobj(w):
+        raise ValueError(f"{name} must be real angular frequencies in rad/s, got dtype {w.dtype}")
+    if w.ndim > 1:
+        raise ValueError(f"{name} must be a scalar or a 1-D array in rad/s, got shape {w.shape}")
+    w = np.atleast_1d(w.astype(float))
+    if w.size == 0:
+        raise ValueError(f"{name} is empty: give at least one frequency in rad/s")
+    if not np.all(np.isfinite(w)):
+        raise ValueError(f"{name} contains NaN or inf")
+    if np.any(w < 0):
+        raise ValueError(f"{name} must be >= 0 rad/s, got a minimum of {w.min()}")
+    return w
+
+
+def _numeric_array(name, value) -> np.ndarray:
+    arr = np.asarray(value)
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+        raise ValueError(f"{name} must be a numeric array, got dtype {arr.dtype}")
+    if arr.size == 0:
+        raise ValueError(f"{name} is empty (shape {arr.shape})")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr
+
+
+def _is_linear_model(sys) -> bool:
+    from mimo_cmp.plants.linear import LinearModel
+
+    return isinstance(sys, LinearModel)
+
+
+def _control_lti(sys):
+    """``sys`` if it is a python-control LTI system, else ``None`` (python-control imported lazily)."""
+    try:
+        import control
+    except ImportError:  # pragma: no cover - python-control is a dependency
+        return None
+    if isinstance(sys, control.LTI):
+        if sys.dt is True:
+            raise ValueError(
+                "the python-control system is discrete with an unspecified sample time (dt=True): "
+                "frequencies in rad/s are undefined; give it a numeric dt"
+            )
+        return sys
+    if isinstance(sys, control.InputOutputSystem):
+        raise TypeError(
+            f"{type(sys).__name__} is not linear: linearise it first (e.g. mimo_cmp.plants.linear.linearize "
+            "or control.linearize) and pass the linear model"
+        )
+    return None
+
+
+def _response_and_omega(sys, omega):
+    """Frequency response and the frequencies it belongs to.
+
+    Returns
+    -------
+    G : (n, p, m) complex ndarray
+    w : (n,) ndarray, rad/s
+        ``[0.]`` for a static ``(p, m)`` matrix (its response is the same at every
+        frequency; it is returned once, as the steady-state gain).
+    """
+    lti = None if isinstance(sys, np.ndarray) else _control_lti(sys)
+    if _is_linear_model(sys) or lti is not None:
+        import control
+
+        if lti is not None and isinstance(lti, control.FrequencyResponseData) and omega is None:
+            w = _omega(lti.omega)
+        elif omega is None:
+            raise ValueError(f"omega (rad/s) is required to evaluate a dynamic system ({type(sys).__name__})")
+        else:
+            w = _omega(omega)
+        if lti is None:
+            G = sys.freqresp(w)
+        else:
+            # squeeze=False: always (p, m, n), also for SISO systems.
+            G = np.moveaxis(np.asarray(lti.frequency_response(w, squeeze=False).complex), -1, 0)
+        G = np.asarray(G, dtype=complex)
+        if not np.all(np.isfinite(G)):
+            bad = w[~np.all(np.isfinite(G), axis=(1, 2))]
+            raise ValueError(f"the frequency response is infinite or NaN at omega = {bad.tolist()} rad/s (a pole)")
+        return G, w
+    if isinstance(sys, (list, tuple, np.ndarray)) or np.isscalar(sys):
+        arr = _numeric_array("the frequency response", sys)
+        if arr.ndim == 2:
+            return arr.astype(complex)[None], np.zeros(1)
+        if arr.ndim == 3:
+            if omega is None:
+                return arr.astype(complex), None
+            w = _omega(omega)
+            if w.size != arr.shape[0]:
+                raise ValueError(
+                    f"omega has {w.size} frequencies but the (n_omega, p, m) response has {arr.shape[0]}"
+                )
+            return arr.astype(complex), w
+        raise ValueError(
+            f"an array system must be a (p, m) gain or an (n_omega, p, m) frequency response, got shape {arr.shape}"
+        )
+    raise TypeError(
+        f"cannot evaluate a {type(sys).__name__}: give a (p, m) or (n_omega, p, m) array, a "
+        "mimo_cmp LinearModel, or a python-control StateSpace/TransferFunction/FrequencyResponseData"
+    )
+
+
+def as_frequency_response(sys, omega=None) -> np.ndarray:
+    """Frequency response of ``sys`` as one complex array.
+
+    Parameters
+    ----------
+    sys : array_like, LinearModel, or python-control LTI system
+        * ``(p, m)`` array (real or complex): a static gain; ``omega`` is
+          ignored and the result has ``n_omega = 1``.
+        * ``(n_omega, p, m)`` array: an evaluated frequency response, returned
+          as complex; if ``omega`` is given its length must be ``n_omega``.
+        * :class:`mimo_cmp.plants.linear.LinearModel`: evaluated with its
+          ``freqresp`` (``G(j omega)``, or ``G(exp(j omega dt))`` if discrete).
+        * python-control ``StateSpace`` or ``TransferFunction``, continuous or
+          discrete (numeric ``dt``): evaluated with
+          ``sys.frequency_response(omega)``. A ``FrequencyResponseData`` is
+          evaluated at its own frequencies when ``omega`` is None.
+    omega : float or (n_omega,) array_like, rad/s, optional
+        Real, finite, non-negative angular frequencies; required for the
+        dynamic systems. For discrete systems, frequencies above the Nyquist
+        frequency ``pi / dt`` alias.
+
+    Returns
+    -------
+    (n_omega, p, m) complex ndarray
+        Output unit per input unit (kPa/V for the head), frequency-major.
+
+    Raises
+    ------
+    ValueError
+        If ``omega`` is missing for a dynamic system, is not real, finite,
+        non-negative and at most 1-D, does not match an evaluated response, if
+        an array has the wrong number of dimensions or NaN/inf, or if the
+        response is infinite at some frequency (a pole on the axis).
+    TypeError
+        For an unsupported kind of system (e.g. a nonlinear python-control
+        system: linearise it first).
+    """
+    return _response_and_omega(sys, omega)[0]
+
+
+def _steady_state_gain(sys, G, w):
+    """Real steady-state gain and where it came from.
+
+    Uses the exact DC gain (``s = 0`` or ``z = 1``) when the system provides a
+    finite one, else the real part of the response at the lowest frequency
+    ``w0`` (an ``O(w0^2)`` approximation of ``G(0)`` for a real system, since
+    the real part is even in ``omega``).
+
+    Returns
+    -------
+    G0 : (p, m) float ndarray
+    source : str
+    """
+    p, m = G.shape[1:]
+    if isinstance(sys, (list, tuple, np.ndarray)) and np.ndim(sys) == 2:
+        return np.real(G[0]).copy(), "static gain matrix"
+    dc = None
+    if _is_linear_model(sys):
+        try:
+            dc = np.asarray(sys.dcgain())
+        except ValueError:  # a pole at s = 0 (z = 1): no finite DC gain
+            dc = None
+    else:
+        lti = None if isinstance(sys, (list, tuple, np.ndarray)) else _control_lti(sys)
+        import control
+
+        if lti is not None and not isinstance(lti, control.FrequencyResponseData):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                dc = np.asarray(lti.dcgain(), dtype=complex).reshape(p, m)
+    if dc is not None and np.all(np.isfinite(dc)) and np.all(np.abs(np.imag(dc)) <= 1e-12 * (1 + np.abs(dc))):
+        return np.real(dc).astype(float).reshape(p, m), "DC gain"
+    if w is None:
+        raise ValueError("omega (rad/s) is needed to pick the lowest frequency of an (n_omega, p, m) response")
+    k = int(np.argmin(w))
+    return np.real(G[k]).copy(), f"Re G(j*{w[k]:g} rad/s), the lowest frequency (no finite DC gain)"
