@@ -139,10 +139,10 @@ def plot(res, table):
             ax.plot([t_resp], [sp], "o", color=line.get_color(), ms=4)
         ax.plot([table["paper_response_s"].iloc[b]], [sp], "x", color=line.get_color(), ms=6)
         axu.plot(res.t, res.u[:, b, 0], lw=0.8, color=line.get_color())
-    ax.plot(res.t, kpa_to_psi(res.y[:, 0, 1]), color="0.5", lw=0.8, label="chamber 2 (held at 3.5 psi)")
     ax.set_ylim(-0.1, 2.4)
     ax.set_ylabel("chamber 1 pressure [psi]")
-    ax.set_title("Table 1 reproduction: o simulated, x paper response time")
+    ax.set_title("Table 1 reproduction (chamber 2 held at 3.5 psi): o simulated, x paper response time",
+                 fontsize="medium")
     ax.legend(fontsize="x-small", ncol=3, loc="lower right")
     axu.set_ylabel("valve 1 command [V]")
     axu.set_xlabel("t [s]")
