@@ -68,7 +68,8 @@ def test_integrator_moves_by_kp_ki_e_dt(shape, e_kpa):
 
 def test_integral_band_follows_documented_rule():
     c = _ctrl(separation=1.35, separation_abs=0.05)
-    r = np.array([20.0, 20.0, 1.0, 0.0])
+    # (a zone at r = 0 is vented, not regulated: see the test below, so the band is checked at r > 0)
+    r = np.array([20.0, 20.0, 1.0, 0.1])
     expected = np.maximum(1.35 * np.abs(r) / (1.0 + c.kp), 0.05 * 6.894757293168361)
     np.testing.assert_allclose(c.integral_band(r), expected, rtol=1e-15)
     # just inside the band integrates, just outside does not
@@ -212,3 +213,19 @@ def test_batch_equals_separate_controllers():
             np.testing.assert_array_equal(ub[b], s.step(y[k, b], r[k, b]))
         integrating_seen |= [batch.info.integrating.any(), (~batch.info.integrating).any()]
     assert integrating_seen.all()
+
+
+def test_zero_set_pressure_vents_and_resets_the_integrator():
+    # the paper's "valve set to zero in advance": r = 0 gives u_min whatever the (noisy) reading, and the
+    # integrator restarts from 0 when the zone is asked to move again
+    pi = IntegralSeparationPI.paper_table2()
+    pi.reset(u0=np.array([1.0, 1.0, 1.0, 1.0]))
+    r = np.array([0.0, 10.0, 0.0, 10.0])
+    for y0 in (-0.02, 0.02, -0.01):
+        u = pi.step(np.array([y0, 10.0, y0, 10.0]), r)
+        np.testing.assert_array_equal(u[[0, 2]], 0.0)
+        # the zones with a set pressure keep holding their bumpless command (y == r: no change)
+        np.testing.assert_allclose(u[[1, 3]], 1.0, rtol=0, atol=1e-12)
+    # zone 1 asked to 10 kPa again, reading 10 kPa: no integral memory of the vented phase -> u = 0
+    u = pi.step(np.full(4, 10.0), np.full(4, 10.0))
+    assert u[0] == 0.0 and u[1] == pytest.approx(1.0)

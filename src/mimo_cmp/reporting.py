@@ -48,8 +48,14 @@ def _jsonable(v):
 
 
 def git_commit(path=None) -> str | None:
-    """Commit of the git checkout holding ``path`` (default: this package), with ``+dirty`` if modified."""
-    p = Path(path or __file__).resolve()
+    """Commit of the git checkout holding ``path``, with ``+dirty`` if modified.
+
+    Default: the checkout holding this package (an editable install), else the
+    current working directory (a regular install run from a checkout).
+    """
+    if path is None:
+        return git_commit(Path(__file__)) or git_commit(Path.cwd())
+    p = Path(path).resolve()
     where = p if p.is_dir() else p.parent
     try:
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True, text=True, timeout=10)

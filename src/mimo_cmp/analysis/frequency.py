@@ -9,6 +9,9 @@ functions go through it, so a system is evaluated in one way only.
 
 from __future__ import annotations
 
+import numbers
+import warnings
+
 import numpy as np
 
 __all__ = ["as_frequency_response"]
@@ -93,13 +96,17 @@ def _response_and_omega(sys, omega):
             G = sys.freqresp(w)
         else:
             # squeeze=False: always (p, m, n), also for SISO systems.
-            G = np.moveaxis(np.asarray(lti.frequency_response(w, squeeze=False).complex), -1, 0)
+            with warnings.catch_warnings():  # a pole on the axis is reported below, as an error
+                warnings.filterwarnings(
+                    "ignore", message="(divide by zero|invalid value) encountered", category=RuntimeWarning
+                )
+                G = np.moveaxis(np.asarray(lti.frequency_response(w, squeeze=False).complex), -1, 0)
         G = np.asarray(G, dtype=complex)
         if not np.all(np.isfinite(G)):
             bad = w[~np.all(np.isfinite(G), axis=(1, 2))]
             raise ValueError(f"the frequency response is infinite or NaN at omega = {bad.tolist()} rad/s (a pole)")
         return G, w
-    if isinstance(sys, (list, tuple, np.ndarray)) or np.isscalar(sys):
+    if isinstance(sys, (list, tuple, np.ndarray, numbers.Number)):
         arr = _numeric_array("the frequency response", sys)
         if arr.ndim == 2:
             return arr.astype(complex)[None], np.zeros(1)
@@ -162,21 +169,26 @@ def as_frequency_response(sys, omega=None) -> np.ndarray:
 
 
 def _steady_state_gain(sys, G, w):
-    """Real steady-state gain and where it came from.
+    """Steady-state gain, where it came from, and whether it is exact.
 
     Uses the exact DC gain (``s = 0`` or ``z = 1``) when the system provides a
-    finite one, else the real part of the response at the lowest frequency
-    ``w0`` (an ``O(w0^2)`` approximation of ``G(0)`` for a real system, since
-    the real part is even in ``omega``).
+    finite one; else the (complex) response at the lowest frequency in ``w``,
+    the best available approximation of the limit ``omega -> 0`` (for an
+    integrating channel that limit is infinite, but the RGA's limit exists).
 
     Returns
     -------
-    G0 : (p, m) float ndarray
+    G0 : (p, m) ndarray
+        Real if exact, else complex ``G(j w_min)``.
     source : str
+    exact : bool
     """
     p, m = G.shape[1:]
     if isinstance(sys, (list, tuple, np.ndarray)) and np.ndim(sys) == 2:
-        return np.real(G[0]).copy(), "static gain matrix"
+        arr = G[0]
+        if np.all(arr.imag == 0):
+            return arr.real.copy(), "static gain matrix", True
+        return arr.copy(), "static gain matrix (complex)", False
     dc = None
     if _is_linear_model(sys):
         try:
@@ -191,8 +203,8 @@ def _steady_state_gain(sys, G, w):
             with np.errstate(divide="ignore", invalid="ignore"):
                 dc = np.asarray(lti.dcgain(), dtype=complex).reshape(p, m)
     if dc is not None and np.all(np.isfinite(dc)) and np.all(np.abs(np.imag(dc)) <= 1e-12 * (1 + np.abs(dc))):
-        return np.real(dc).astype(float).reshape(p, m), "DC gain"
+        return np.real(dc).astype(float).reshape(p, m), "DC gain", True
     if w is None:
         raise ValueError("omega (rad/s) is needed to pick the lowest frequency of an (n_omega, p, m) response")
     k = int(np.argmin(w))
-    return np.real(G[k]).copy(), f"Re G(j*{w[k]:g} rad/s), the lowest frequency (no finite DC gain)"
+    return G[k].copy(), f"G(j*{w[k]:g} rad/s), the lowest frequency (no finite DC gain available)", False

@@ -29,6 +29,12 @@ once the error is within ``separation`` times that offset (default 1.35,
 i.e. 15 % of ``r`` for Kp = 8). ``separation <= 1`` would never switch the
 integral on after a large step, and is refused.
 
+Zero set pressure: a zone whose set pressure is 0 is vented, as in the paper
+("the electrical proportional valve is set to zero in advance"): its command
+is ``u_min`` and its integrator is reset. Without this rule the loop would
+regulate sensor noise around 0 through a valve that cannot pull below 0, and
+the rectified noise would keep the chamber slightly pressurised.
+
 Anti-windup: conditional integration (the integrator does not move when the
 command is saturated and the error would drive it further), and the
 integrator is clamped to the demand range of the valves.
@@ -159,9 +165,11 @@ class IntegralSeparationPI(Controller):
         pushes_up = (demand >= hi) & (e > 0)
         pushes_down = (demand <= lo) & (e < 0)
         integrate = near & ~pushes_up & ~pushes_down
-        u = np.minimum(np.maximum(demand / self.valve_gain, self.u_min), self.u_max)
+        vent = r <= 0.0
+        integrate &= ~vent
+        u = np.where(vent, self.u_min, np.minimum(np.maximum(demand / self.valve_gain, self.u_min), self.u_max))
         # the integrator update acts from the next sample on (forward Euler)
         self._integ = np.where(integrate, np.minimum(np.maximum(self._integ + self._kpki_dt * e, lo), hi),
-                               self._integ)
-        self._info = PIStepInfo(saturated=(demand <= lo) | (demand >= hi), integrating=integrate)
+                               np.where(vent, 0.0, self._integ))
+        self._info = PIStepInfo(saturated=~vent & ((demand <= lo) | (demand >= hi)), integrating=integrate)
         return u

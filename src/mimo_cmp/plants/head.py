@@ -93,8 +93,14 @@ class _NumpyOps:
 
     @staticmethod
     def volume_gain(v):
-        # (..., 7) creep and wall volumes -> (..., 4) volume gained by each chamber
-        return v @ _VOLUME_MAP
+        # (..., 7) creep and wall volumes -> (..., 4) volume gained by each chamber:
+        # own creep, + the wall to the outer neighbour, - the wall to the inner one. Written
+        # elementwise, not as a matmul: BLAS may sum in a batch-size-dependent order, and a run
+        # must give the same bits alone as inside any batch.
+        out = v[..., 0:4].copy()
+        out[..., 0:3] += v[..., 4:7]
+        out[..., 1:4] -= v[..., 4:7]
+        return out
 
 
 class _CasadiOps:
