@@ -1,0 +1,186 @@
+"""Registered controllers: ``REGISTRY[name](plant_or_model, dt) -> designed Controller``.
+
+Every factory builds a controller with sensible defaults, designed on a
+**design model**, never on the truth the studies judge it on:
+
+* given a :class:`~mimo_cmp.plants.params.Plant`, the plant is taken as the
+  *design head* (a model of the head). Model-based controllers are designed
+  on its linearisation at :data:`DESIGN_P_OP_PSI` (1.5 psi in every zone),
+  and loop gains are tuned by simulation on it
+  (:mod:`mimo_cmp.controllers.tuning`);
+* given a :class:`~mimo_cmp.plants.linear.LinearModel`, model-based
+  controllers are designed on it directly, and loop gains are not tuned
+  (the paper's Table 2 gains are used) because there is no head to simulate.
+  ``pi_tuned`` needs a head and raises ``TypeError``.
+
+:func:`design_head` makes the design head used by the studies and tests
+from a truth: the calibrated head with documented parameter errors, so that
+"designed on a model, judged on the truth" holds.
+
+Tuning results are cached per (design head, dt) for the session; they are
+deterministic (fixed noise seed).
+
+Names: ``pi_paper_t2``, ``pi_paper_t3`` (the paper's gains, presets),
+``pi_tuned`` (automated sequential tuning, its Table 3 stage),
+``static_decoupler``, ``static_decoupler_wc``, ``dynamic_ideal``,
+``dynamic_simplified``, ``dynamic_inverted``, ``dynamic_ideal_mid`` (the
+ideal decoupler designed at :data:`MID_P_OP_PSI`, the midpoint of the
+profile step, instead of the uniform 1.5 psi), ``svd``, ``lqi``. Every
+dynamic decoupler is realisable on the head's linearisations (their zeros
+are all inside the unit circle), so all are registered;
+:func:`~mimo_cmp.controllers.decoupling.dynamic_precompensator` raises
+``ValueError`` with the reason for a model where one is not.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from mimo_cmp.controllers.decoupling import DynamicDecoupler, StaticDecoupler
+from mimo_cmp.controllers.lqi import LQI
+from mimo_cmp.controllers.pi import IntegralSeparationPI
+from mimo_cmp.controllers.svd import SVDController
+from mimo_cmp.plants.linear import LinearModel, linearize
+from mimo_cmp.plants.params import Plant
+from mimo_cmp.units import psi_to_kpa
+
+__all__ = ["REGISTRY", "DESIGN_P_OP_PSI", "MID_P_OP_PSI", "OMEGA_C", "design_head", "design_model", "make",
+           "sequential_gains"]
+
+#: Operating point of the design linearisation, psi.
+DESIGN_P_OP_PSI = (1.5, 1.5, 1.5, 1.5)
+#: Operating point of the "_mid" design: the midpoint of the profile step 1.5 -> (2, 1, 2, 1) psi,
+#: where the shared walls are half-saturated (a secant linearisation of the move).
+MID_P_OP_PSI = (1.75, 1.25, 1.75, 1.25)
+#: Crossover frequency of the "_wc" static decoupler and of the SVD controller, rad/s
+#: (the chambers' bandwidths are 1-30 rad/s; the coupling peaks at 3-10 rad/s).
+OMEGA_C = 5.0
+#: Parameter errors of the design head relative to the truth.
+DESIGN_HEAD_ERRORS = {"volume": 1.10, "wall_max": 1.20, "resistance": 0.90}
+
+_CACHE: dict = {}
+
+
+def design_head(truth: Plant, errors=None) -> Plant:
+    """A design head: the truth with multiplicative parameter errors (default :data:`DESIGN_HEAD_ERRORS`)."""
+    errors = DESIGN_HEAD_ERRORS if errors is None else errors
+    h = truth.head
+    return truth.replace(head=h.replace(**{k: np.asarray(getattr(h, k)) * f for k, f in errors.items()}))
+
+
+def _key(plant, dt, what):
+    if isinstance(plant, Plant):
+        return (what, json.dumps(plant.to_dict(), sort_keys=True, default=str), float(dt))
+    return None
+
+
+def design_model(plant_or_model, p_op_psi=DESIGN_P_OP_PSI) -> LinearModel:
+    """The linear design model: a LinearModel as given, or a head's linearisation at ``p_op_psi``."""
+    if isinstance(plant_or_model, LinearModel):
+        return plant_or_model
+    if isinstance(plant_or_model, Plant):
+        key = ("lin", json.dumps(plant_or_model.to_dict(), sort_keys=True, default=str), tuple(p_op_psi))
+        if key not in _CACHE:
+            _CACHE[key] = linearize(plant_or_model.head, psi_to_kpa(np.asarray(p_op_psi, dtype=float)))
+        return _CACHE[key]
+    raise TypeError(f"expected a Plant (design head) or a LinearModel, got {type(plant_or_model).__name__}")
+
+
+def sequential_gains(plant: Plant, dt=0.01):
+    """The automated sequential tuning of the design head (cached): a SequentialTuning."""
+    from mimo_cmp.controllers.tuning import sequential_tuning
+
+    if not isinstance(plant, Plant):
+        raise TypeError("pi_tuned runs the paper's sequential tuning on a head: give a Plant (design head), "
+                        f"not a {type(plant).__name__}")
+    if abs(dt - 0.01) > 1e-12:
+        raise ValueError("the sequential tuning simulates at the scenarios' dt = 0.01 s")
+    key = _key(plant, dt, "sequential")
+    if key not in _CACHE:
+        _CACHE[key] = sequential_tuning(plant)
+    return _CACHE[key]
+
+
+def _tuned(ctrl_cls, plant_or_model, dt, name, per_loop=True, p_op_psi=DESIGN_P_OP_PSI, **kw):
+    """Design ``ctrl_cls(**kw)`` on the design model; with a head, tune its loop gains on it."""
+    model = design_model(plant_or_model, p_op_psi)
+    proto = ctrl_cls(dt=dt, **kw).design(model)
+    if not isinstance(plant_or_model, Plant):
+        return proto
+    from mimo_cmp.controllers.tuning import tune_loops
+
+    key = _key(plant_or_model, dt, name)
+    if key not in _CACHE:
+        if abs(dt - 0.01) > 1e-12:
+            raise ValueError("loop tuning simulates at the scenarios' dt = 0.01 s")
+        _CACHE[key] = tune_loops(plant_or_model, proto, per_loop=per_loop)
+    kp, ki = _CACHE[key]
+    return ctrl_cls(dt=dt, kp=kp, ki=ki, **kw).design(model)
+
+
+def _pi_paper_t2(plant_or_model, dt=0.01):
+    return IntegralSeparationPI.paper_table2(dt=dt)
+
+
+def _pi_paper_t3(plant_or_model, dt=0.01):
+    return IntegralSeparationPI.paper_table3(dt=dt)
+
+
+def _pi_tuned(plant_or_model, dt=0.01):
+    st = sequential_gains(plant_or_model, dt)
+    return IntegralSeparationPI(dt=dt, **st.table3)
+
+
+def _static(plant_or_model, dt=0.01):
+    return _tuned(StaticDecoupler, plant_or_model, dt, "static_decoupler")
+
+
+def _static_wc(plant_or_model, dt=0.01):
+    return _tuned(StaticDecoupler, plant_or_model, dt, "static_decoupler_wc", omega_c=OMEGA_C)
+
+
+def _dynamic(kind, p_op_psi=DESIGN_P_OP_PSI, suffix=""):
+    def make_dynamic(plant_or_model, dt=0.01):
+        return _tuned(DynamicDecoupler, plant_or_model, dt, f"dynamic_{kind}{suffix}", kind=kind,
+                      p_op_psi=p_op_psi)
+
+    make_dynamic.__name__ = f"make_dynamic_{kind}{suffix}"
+    return make_dynamic
+
+
+def _svd(plant_or_model, dt=0.01):
+    # one common gain pair: the loops are directions, not zones
+    return _tuned(SVDController, plant_or_model, dt, "svd", per_loop=False, omega=OMEGA_C)
+
+
+def _lqi(plant_or_model, dt=0.01):
+    return LQI(dt=dt).design(design_model(plant_or_model))
+
+
+#: name -> factory(plant_or_model, dt) -> designed Controller
+REGISTRY = {
+    "pi_paper_t2": _pi_paper_t2,
+    "pi_paper_t3": _pi_paper_t3,
+    "pi_tuned": _pi_tuned,
+    "static_decoupler": _static,
+    "static_decoupler_wc": _static_wc,
+    "dynamic_ideal": _dynamic("ideal"),
+    "dynamic_simplified": _dynamic("simplified"),
+    "dynamic_inverted": _dynamic("inverted"),
+    "dynamic_ideal_mid": _dynamic("ideal", MID_P_OP_PSI, "_mid"),
+    "svd": _svd,
+    "lqi": _lqi,
+}
+
+
+def make(name, plant_or_model, dt=0.01):
+    """Build the registered controller ``name`` (``KeyError`` lists the names)."""
+    try:
+        factory = REGISTRY[name]
+    except KeyError:
+        raise KeyError(f"unknown controller {name!r}; registered: {', '.join(REGISTRY)}") from None
+    ctrl = factory(plant_or_model, dt)
+    ctrl.name = name
+    return ctrl

@@ -1,0 +1,170 @@
+"""The controller contract, run on every registered controller.
+
+Every controller is designed on the *design head* (the truth with parameter
+errors, :func:`mimo_cmp.controllers.registry.design_head`) and judged on the
+calibrated nonlinear head with noise, D/A, A/D and the valve dead band.
+"""
+
+import numpy as np
+import pytest
+
+from mimo_cmp import metrics
+from mimo_cmp.controllers.base import Controller
+from mimo_cmp.controllers.registry import REGISTRY, design_head, make
+from mimo_cmp.sim.scenario import Scenario
+from mimo_cmp.sim.simulator import simulate
+from mimo_cmp.units import kpa_to_psi, psi_to_kpa
+
+NAMES = list(REGISTRY)
+SSE_SPEC_PSI = 0.02
+
+
+@pytest.fixture(scope="session")
+def design(default_plant):
+    return design_head(default_plant)
+
+
+@pytest.fixture(scope="session")
+def built(design):
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            cache[name] = make(name, design)
+        return cache[name]
+
+    return get
+
+
+@pytest.mark.parametrize("name", NAMES, ids=NAMES)
+def test_shapes_finite_and_bumpless(name, built, default_plant):
+    c = built(name)
+    assert isinstance(c, Controller)
+    assert c.name == name
+    y0 = psi_to_kpa(np.array([1.0, 1.5, 2.0, 0.5]))
+    u0 = y0 / 10.0
+    c.reset(y0=y0, u0=u0)
+    u = c.step(y0, y0)
+    assert u.shape == (4,) and np.all(np.isfinite(u))
+    np.testing.assert_allclose(u, u0, atol=1e-6)  # bumpless: holds the plant where it is
+    c.reset(y0=np.tile(y0, (3, 1)), u0=np.tile(u0, (3, 1)))
+    ub = c.step(np.tile(y0, (3, 1)), np.tile(y0 + 1.0, (3, 1)))
+    assert ub.shape == (3, 4) and np.all(np.isfinite(ub))
+    assert c.info is not None and c.info.saturated.shape == (3, 4)
+    assert isinstance(c.hyperparameters(), dict)
+    with pytest.raises(ValueError):
+        c.step(np.zeros(3), np.zeros(3))
+    with pytest.raises(ValueError):
+        c.step(np.full(4, np.nan), np.zeros(4))
+
+
+@pytest.mark.parametrize("name", NAMES, ids=NAMES)
+def test_reset_reproduces_bit_for_bit(name, built, default_plant):
+    c = built(name)
+    sc = Scenario.step_psi(before_psi=[1.5] * 4, after_psi=[2.0, 1.0, 2.0, 1.0], duration=0.5, seed=3)
+    a = simulate(default_plant, c, [sc, sc.with_seed(4)])
+    b = simulate(default_plant, c, [sc, sc.with_seed(4)])
+    assert np.array_equal(a.u, b.u)
+    assert np.array_equal(a.y, b.y)
+
+
+@pytest.mark.parametrize("name", NAMES, ids=NAMES)
+def test_set_pressures_reached_on_nonlinear_plant(name, built, default_plant):
+    """Acceptance: all-zone set pressures 0.5, 1, 1.5, 2 psi, noise on, error < 0.02 psi on every zone."""
+    c = built(name)
+    scs = [Scenario.step_psi(before_psi=[0.0] * 4, after_psi=[s] * 4, duration=3.5, seed=11)
+           for s in (0.5, 1.0, 1.5, 2.0)]
+    res = simulate(default_plant, c, scs)
+    sse = kpa_to_psi(metrics.steady_state_error(res))
+    assert np.all(sse < SSE_SPEC_PSI), sse
+    assert np.all(np.isfinite(metrics.response_time(res)))
+    assert np.all(res.u >= c.u_min) and np.all(res.u <= c.u_max)
+
+
+@pytest.mark.parametrize("name", NAMES, ids=NAMES)
+def test_limits_and_anti_windup_on_a_saturating_step(name, built, default_plant):
+    """A 0 -> 9 psi step drives every controller into the 10 V limit; no windup afterwards."""
+    c = built(name)
+    sc = Scenario.step_psi(before_psi=[0.0] * 4, after_psi=[9.0] * 4, duration=4.0, seed=5)
+    res = simulate(default_plant, c, sc)
+    assert np.all(res.u >= c.u_min) and np.all(res.u <= c.u_max)
+    assert np.any(res.u >= c.u_max - 1e-9), "the test step does not saturate this controller"
+    assert np.all(kpa_to_psi(metrics.steady_state_error(res)) < SSE_SPEC_PSI)
+    assert np.all(metrics.overshoot(res) < 25.0), metrics.overshoot(res)
+
+
+@pytest.mark.parametrize("name", NAMES, ids=NAMES)
+def test_bad_hyperparameters_raise(name, built):
+    cls = type(built(name))
+    for bad in ({"dt": -0.01}, {"u_min": 5.0, "u_max": 1.0}, {"u_max": 12.0}):
+        with pytest.raises(ValueError):
+            cls(**bad)
+
+
+@pytest.mark.parametrize(
+    "cls_name, bad",
+    [
+        ("IntegralSeparationPI", {"kp": -1.0}),
+        ("IntegralSeparationPI", {"separation": 1.0}),
+        ("StaticDecoupler", {"omega_c": -1.0}),
+        ("StaticDecoupler", {"omega_c": 1e4}),
+        ("StaticDecoupler", {"ki": [1.0, 2.0]}),
+        ("DynamicDecoupler", {"kind": "perfect"}),
+        ("DynamicDecoupler", {"kp": 0.0}),
+        ("SVDController", {"omega": 0.0}),
+        ("LQI", {"q_i": 0.0}),
+        ("LQI", {"r_u": -1.0}),
+        ("LQI", {"v_y": float("nan")}),
+    ],
+)
+def test_specific_bad_hyperparameters(cls_name, bad):
+    import mimo_cmp.controllers as ctl
+
+    with pytest.raises(ValueError):
+        getattr(ctl, cls_name)(**bad)
+
+
+def test_step_before_design_is_a_clear_error():
+    from mimo_cmp.controllers import LQI, DynamicDecoupler
+
+    for c in (DynamicDecoupler(), LQI()):
+        c.reset()
+        with pytest.raises(RuntimeError, match="design"):
+            c.step(np.zeros(4), np.zeros(4))
+
+
+def test_unknown_name_lists_registered():
+    with pytest.raises(KeyError, match="registered"):
+        make("pid_magic", None)
+
+
+@pytest.mark.parametrize("name", NAMES, ids=NAMES)
+def test_factories_accept_a_linear_model(name, default_plant):
+    """Given a bare LinearModel, model-based controllers are designed on it (paper gains for the loops)."""
+    from mimo_cmp.plants.linear import paper_model
+
+    if name == "pi_tuned":
+        with pytest.raises(TypeError, match="head"):
+            make(name, paper_model())
+        return
+    for model in (paper_model(), linearize_default(default_plant)):
+        c = make(name, model)
+        c.reset(y0=np.full(4, 10.0), u0=np.full(4, 1.0))
+        u = c.step(np.full(4, 10.0), np.full(4, 10.0))
+        np.testing.assert_allclose(u, 1.0, atol=1e-6)
+
+
+def linearize_default(plant):
+    from mimo_cmp.plants.linear import linearize
+
+    return linearize(plant.head, psi_to_kpa([1.0] * 4))
+
+
+@pytest.mark.parametrize("name", NAMES, ids=NAMES)
+def test_zero_set_pressure_vents(name, built, default_plant):
+    """A zone set to 0 is vented (u = u_min), as the paper's PI does; the others still track."""
+    c = built(name)
+    sc = Scenario.step_psi(before_psi=[0.0, 1.0, 1.0, 0.0], after_psi=[0.0, 1.5, 1.5, 0.0], duration=3.0, seed=1)
+    res = simulate(default_plant, c, sc)
+    assert np.all(res.u[:, [0, 3]] == c.u_min)
+    assert np.all(kpa_to_psi(metrics.steady_state_error(res))[[1, 2]] < SSE_SPEC_PSI)
