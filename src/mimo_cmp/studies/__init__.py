@@ -13,6 +13,7 @@ STUDIES = {
     "calibration": "mimo_cmp.studies.calibration",
     "table1": "mimo_cmp.studies.table1",
     "benchmark": "mimo_cmp.studies.benchmark",
+    "identification": "mimo_cmp.studies.identification",
     "controllers": "mimo_cmp.studies.controllers",
 }
 
