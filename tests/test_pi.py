@@ -229,3 +229,22 @@ def test_zero_set_pressure_vents_and_resets_the_integrator():
     # zone 1 asked to 10 kPa again, reading 10 kPa: no integral memory of the vented phase -> u = 0
     u = pi.step(np.full(4, 10.0), np.full(4, 10.0))
     assert u[0] == 0.0 and u[1] == pytest.approx(1.0)
+
+
+def test_with_gains_batch_equals_separate_controllers():
+    # per-run gains (B, 4): each run behaves exactly like a controller built with its own gains
+    base = IntegralSeparationPI.paper_table2()
+    kp = np.array([[8.0, 12.0, 15.0, 11.0], [5.0, 11.0, 12.0, 11.0]])
+    ki = np.array([[5.0, 6.0, 6.0, 6.0], [5.0, 6.0, 6.0, 6.0]])
+    batch = base.with_gains(kp, ki)
+    singles = [IntegralSeparationPI(kp=kp[b], ki=ki[b]) for b in range(2)]
+    rng = np.random.default_rng(3)
+    r = np.full((2, 4), 10.0)
+    for _ in range(20):
+        y = r - rng.uniform(-1.0, 1.0, (2, 4))
+        u = batch.step(y, r)
+        for b in range(2):
+            np.testing.assert_array_equal(u[b], singles[b].step(y[b], r[b]))
+    assert base.kp.shape == (4,)  # the original is untouched
+    with pytest.raises(ValueError, match="shape"):
+        base.with_gains(kp, ki[:, :3])

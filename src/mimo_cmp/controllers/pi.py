@@ -122,6 +122,34 @@ class IntegralSeparationPI(Controller):
         self._integ = None
         self._u0 = None
 
+    def with_gains(self, kp, ki):
+        """A copy with other gains, possibly one set per run of a batch.
+
+        Parameters
+        ----------
+        kp, ki : (4,) or (B, 4) array_like (dimensionless, 1/s)
+            Gains; ``(B, 4)`` gives run ``b`` of a batch the gains ``kp[b], ki[b]``
+            (batched gain searches simulate many candidates in one call).
+
+        Returns
+        -------
+        IntegralSeparationPI (or subclass), reset; everything else shared.
+        """
+        import copy
+
+        kp = np.array(kp, dtype=float)
+        ki = np.array(ki, dtype=float)
+        if kp.shape != ki.shape or kp.ndim not in (1, 2) or kp.shape[-1] != self.kp.shape[-1]:
+            raise ValueError(f"kp and ki must both have shape ({self.kp.shape[-1]},) or (B, {self.kp.shape[-1]}), "
+                             f"got {kp.shape} and {ki.shape}")
+        if not (np.isfinite(kp).all() and np.isfinite(ki).all()) or np.any(kp <= 0) or np.any(ki < 0):
+            raise ValueError("gains must be finite, kp > 0 and ki >= 0")
+        c = copy.copy(self)
+        c.kp, c.ki = kp, ki
+        c._kpki_dt = kp * ki * c.dt
+        c.reset()
+        return c
+
     @classmethod
     def paper_table2(cls, **kw):
         """The paper's tuned gains (Table 2)."""

@@ -47,7 +47,6 @@ Objective of the loop tuning behind a decoupler (:func:`tune_loops`)
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -119,15 +118,9 @@ def with_batch_gains(controller, kp, ki):
     """
     if not isinstance(controller, IntegralSeparationPI):
         raise TypeError(f"batch gains need a PI-type controller, got {type(controller).__name__}")
-    kp = np.asarray(kp, dtype=float)
-    ki = np.asarray(ki, dtype=float)
-    if kp.shape != ki.shape or kp.ndim != 2 or np.any(kp <= 0) or np.any(ki < 0):
+    if np.ndim(kp) != 2:
         raise ValueError("kp, ki must be (B, k) arrays, kp > 0, ki >= 0")
-    c = copy.copy(controller)
-    c.kp, c.ki = kp, ki
-    c._kpki_dt = kp * ki * c.dt
-    c.reset()
-    return c
+    return controller.with_gains(kp, ki)
 
 
 def _response(res, horizon=HORIZON_S):
