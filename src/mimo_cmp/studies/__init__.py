@@ -15,6 +15,7 @@ STUDIES = {
     "benchmark": "mimo_cmp.studies.benchmark",
     "identification": "mimo_cmp.studies.identification",
     "controllers": "mimo_cmp.studies.controllers",
+    "mpc_benchmark": "mimo_cmp.studies.mpc_benchmark",
 }
 
 

@@ -1,0 +1,385 @@
+"""The linear MPC controller: estimator, targets, QP backend, fallback, behind the contract.
+
+One step, per batch member ``b``:
+
+1. Kalman filter measurement update of the augmented state ``[x; d]``
+   (model state and constant disturbance, see
+   :mod:`~mimo_cmp.controllers.mpc.formulation`);
+2. targets ``(ys_j, xs_j, us_j)`` for the previewed set pressures
+   ``r_{k}..r_{k+N}`` (the recipe given by :meth:`MPC.set_preview`, else ``r``
+   held over the horizon); an inadmissible set pressure is replaced by the
+   closest admissible steady state and flagged (``status =
+   "reference_infeasible"``);
+3. the QP vectors, one warm-started solve;
+4. the solution is checked (finite, inside the command limits and the rate
+   limit); if the solve failed or the check fails, the **fallback**: the
+   previous plan shifted by one sample while it lasts, then the safe command
+   (hold the last command). ``info.fallback`` is set, ``info.status`` says
+   why, and :attr:`MPC.counters` counts it;
+5. Kalman time update with the command applied.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from mimo_cmp.controllers.base import Controller, StepInfo
+from mimo_cmp.controllers.mpc.backends import USABLE
+from mimo_cmp.controllers.mpc.formulation import (
+    N_SLACK,
+    N_U,
+    MPCFormulation,
+    MPCSettings,
+    SparseForm,
+    default_design_model,
+)
+
+#: QP form each backend gets by default: OSQP factorises a sparse KKT system, and the
+#: simultaneous form is about 2x faster for it (docs/mpc.md); the dense active-set and interior
+#: point solvers get the small condensed QP.
+DEFAULT_QP_FORM = {"osqp": "sparse"}
+from mimo_cmp.sim.scenario import Scenario, schedule_value
+
+#: a returned plan that violates a hard limit by more than this is rejected as garbage, V;
+#: smaller violations (first-order solvers meet constraints only to their tolerance) are
+#: removed by projecting the applied command onto the limits
+_CHECK_TOL = 1e-2
+
+
+def make_backend(name, settings=None):
+    """A QP backend by name: ``osqp``, ``daqp``, ``cvxpy[:osqp|:clarabel]``, ``casadi[:plugin]``."""
+    base, _, sub = name.partition(":")
+    if base == "osqp" and not sub:
+        from mimo_cmp.controllers.mpc.osqp_backend import OSQPBackend
+
+        return OSQPBackend(settings)
+    if base == "daqp" and not sub:
+        from mimo_cmp.controllers.mpc.daqp_backend import DAQPBackend
+
+        return DAQPBackend(settings)
+    if base == "cvxpy":
+        from mimo_cmp.controllers.mpc.cvxpy_backend import CvxpyBackend
+
+        return CvxpyBackend(settings, solver=(sub or "osqp").upper())
+    if base == "casadi":
+        from mimo_cmp.controllers.mpc.casadi_backend import CasadiQPBackend
+
+        return CasadiQPBackend(settings, plugin=sub or "qpoases")
+    raise ValueError(f"unknown MPC backend {name!r}; choose osqp, daqp, cvxpy[:osqp|:clarabel], casadi[:plugin]")
+
+
+@dataclass(frozen=True)
+class MPCStepInfo(StepInfo):
+    """:class:`StepInfo` of the MPC, plus per-batch-member details.
+
+    ``status`` and ``fallback`` summarise the batch (the first member that is
+    not ``"ok"``; any fallback). ``iterations`` is the largest over the
+    batch, ``solve_time`` the total of the solver calls.
+
+    Attributes
+    ----------
+    statuses : tuple of str
+        Status of each batch member.
+    fallbacks : (B,) bool ndarray
+    slack : (B,) ndarray, kPa
+        Largest slack of each member's solution (0: output limits met by the plan).
+    reference_clipped : (B,) bool ndarray
+        The member's set pressure (or its preview) was not admissible.
+    """
+
+    statuses: tuple = ()
+    fallbacks: np.ndarray | None = None
+    slack: np.ndarray | None = None
+    reference_clipped: np.ndarray | None = None
+
+
+class _Member:
+    """Per-run state: estimate, last command, last plan, solver instance."""
+
+    __slots__ = ("xa", "u_prev", "plan", "plan_age", "backend")
+
+    def __init__(self):
+        self.xa = None
+        self.u_prev = None
+        self.plan = None
+        self.plan_age = 0
+        self.backend = None
+
+
+class MPC(Controller):
+    """Linear offset-free MPC with soft pressure and differential-pressure limits.
+
+    Parameters
+    ----------
+    backend : str
+        QP solver: ``"osqp"`` (default), ``"daqp"``, ``"cvxpy"`` (``"cvxpy:osqp"``,
+        ``"cvxpy:clarabel"``), ``"casadi:qpoases"``, ``"casadi:osqp"``, ...
+    solver_settings : dict, optional
+        Backend settings over its defaults (recorded in :meth:`hyperparameters`).
+    horizon, q_y, r_u, r_du, du_max, p_max, dp_max, slack_weight, slack_quad, terminal,
+    disturbance, kf_q_x, kf_q_d, kf_r :
+        See :class:`~mimo_cmp.controllers.mpc.formulation.MPCSettings`
+        (``p_max``, ``dp_max`` in kPa, ``du_max`` in V per sample).
+    qp_form : {"condensed", "sparse"}, optional
+        Which (equivalent) QP the backend solves; default sparse for OSQP,
+        condensed for the others.
+    safe_command : {"hold"} or (4,) array_like, V
+        Command applied when the solver failed and the previous plan is used
+        up: ``"hold"`` keeps the last command.
+    dt : float, s
+    u_min, u_max : float, V
+    """
+
+    name = "mpc"
+
+    def __init__(self, *, backend="osqp", solver_settings=None, qp_form=None, safe_command="hold", dt=0.01,
+                 u_min=0.0, u_max=10.0, **settings):
+        super().__init__(dt=dt, u_min=u_min, u_max=u_max)
+        unknown = set(settings) - set(MPCSettings.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown MPC hyperparameter(s) {sorted(unknown)}; "
+                             f"known: {sorted(MPCSettings.__dataclass_fields__)}")
+        self.settings = MPCSettings(**settings)
+        self.backend_name = str(backend)
+        if qp_form is None:
+            qp_form = DEFAULT_QP_FORM.get(self.backend_name, "condensed")
+        if qp_form not in ("condensed", "sparse"):
+            raise ValueError(f"qp_form must be 'condensed' or 'sparse', got {qp_form!r}")
+        self.qp_form = qp_form
+        self.solver_settings = dict(solver_settings or {})
+        make_backend(self.backend_name, self.solver_settings)  # validate name and settings now
+        if isinstance(safe_command, str):
+            if safe_command != "hold":
+                raise ValueError(f"safe_command must be 'hold' or 4 voltages, got {safe_command!r}")
+            self.safe_command = "hold"
+        else:
+            sc = np.asarray(safe_command, dtype=float)
+            if sc.shape != (4,) or not np.all(np.isfinite(sc)) or np.any(sc < u_min) or np.any(sc > u_max):
+                raise ValueError(f"safe_command must be 4 voltages in [{u_min}, {u_max}], got {safe_command!r}")
+            self.safe_command = sc
+        self.name = f"mpc_{self.backend_name.replace(':', '_')}"
+        self.form = None
+        self._preview = None
+        self._members = []
+        self.counters = Counter()
+
+    # --- design ------------------------------------------------------------------
+    def design(self, model=None):
+        """Build the QP matrices and the Kalman filter for ``model`` (default: the paper's model)."""
+        model = default_design_model() if model is None else model
+        self.form = f = MPCFormulation(model, self.settings, dt=self.dt, u_min=self.u_min, u_max=self.u_max)
+        self.qp = SparseForm(f) if self.qp_form == "sparse" else f
+        s = self.settings
+        nx = f.nx
+        Aa = np.block([[f.A, f.Bd], [np.zeros((N_U, nx)), np.eye(N_U)]])
+        Ca = np.hstack([f.C, f.Cd])
+        W = scipy.linalg.block_diag(s.kf_q_x * np.eye(nx), s.kf_q_d * np.eye(N_U))
+        V = s.kf_r * np.eye(N_U)
+        # steady-state predicted covariance; filtered (current-estimate) gain
+        Pp = scipy.linalg.solve_discrete_are(Aa.T, Ca.T, W + 1e-12 * np.eye(nx + N_U), V)
+        self.kalman_gain = Pp @ Ca.T @ np.linalg.inv(Ca @ Pp @ Ca.T + V)
+        self._Aa, self._Ca = Aa, Ca
+        self._Ba = np.vstack([f.B, np.zeros((N_U, N_U))])
+        self._members = []
+        return self
+
+    def set_preview(self, recipe=None, setpoints=None):
+        """Give the future set pressures (reference preview over the horizon).
+
+        Parameters
+        ----------
+        recipe : Scenario or (m,) array_like of times (s), optional
+            A scenario (its schedule is used), or switching times with
+            ``setpoints`` ``(m, 4)`` kPa. ``None`` removes the preview (``r``
+            held over the horizon). Time 0 is the sample after ``reset``.
+        """
+        if recipe is None:
+            self._preview = None
+        elif isinstance(recipe, Scenario):
+            self._preview = (np.asarray(recipe.times), np.asarray(recipe.setpoints))
+        else:
+            from mimo_cmp.sim.scenario import check_schedule
+
+            self._preview = check_schedule(recipe, setpoints, "setpoints")
+        return self
+
+    # --- contract ------------------------------------------------------------------
+    def hyperparameters(self) -> dict:
+        be = make_backend(self.backend_name, self.solver_settings)
+        return {
+            **super().hyperparameters(),
+            **self.settings.to_dict(),
+            "backend": self.backend_name,
+            "solver_settings": be.describe()["settings"],
+            "safe_command": self.safe_command if isinstance(self.safe_command, str) else self.safe_command.tolist(),
+            "qp_form": self.qp_form,
+            "formulation": f"{self.qp_form} QP, 4N commands + 10 horizon-wide slacks (exact L-inf penalty)",
+        }
+
+    def reset(self, *, y0=None, u0=None):
+        """Back to the initial state; bumpless at pressures ``y0`` (kPa) held by ``u0`` (V)."""
+        if self.form is None:
+            self.design()
+        self._y0 = None if y0 is None else np.array(y0, dtype=float)
+        self._u0 = None if u0 is None else np.clip(np.array(u0, dtype=float), self.u_min, self.u_max)
+        self._k = 0
+        self._members = []
+        self._info = None
+        self.counters = Counter()
+
+    def _init_member(self, b, y):
+        f = self.form
+        m = _Member()
+        u0 = self._u0 if self._u0 is not None else np.full(N_U, self.u_min)
+        u0 = u0[b] if u0.ndim == 2 else u0
+        y0 = self._y0 if self._y0 is not None else y
+        y0 = y0[b] if y0.ndim == 2 else y0
+        du = u0 - f.u_op
+        # model steady state under u0; the disturbance explains the rest of y0
+        xs = np.linalg.solve(np.eye(f.nx) - f.A, f.B @ du)
+        y_model = f.C @ xs
+        if self.settings.disturbance == "output":
+            d = (y0 - f.y_op) - y_model
+        else:
+            # input disturbance: find d with steady state matching y0
+            ys, xs2, us, _ = f.targets((y0)[None, :], np.zeros(N_U))
+            xs = xs2[0]
+            d = us[0] - du
+            xs = np.linalg.solve(np.eye(f.nx) - f.A, f.B @ (du + d))
+        m.xa = np.concatenate([xs, d])
+        m.u_prev = u0.copy()
+        m.backend = make_backend(self.backend_name, self.solver_settings)
+        return m
+
+    def _references(self, r):
+        """Set pressures r_k .. r_{k+N} (N+1, 4) for one member (kPa, absolute)."""
+        N = self.form.N
+        if self._preview is None:
+            return np.broadcast_to(r, (N + 1, N_U))
+        times, sps = self._preview
+        t = (self._k + np.arange(N + 1)) * self.dt
+        out = np.array(schedule_value(times, sps, t, self.dt))
+        out[0] = r
+        return out
+
+    def step(self, y, r):
+        y, r = self._check_io(y, r)
+        if self.form is None:
+            self.design()
+            self.reset()
+        single = y.ndim == 1
+        Y = y[None, :] if single else y
+        R = r[None, :] if single else r
+        B = Y.shape[0]
+        if not self._members:
+            self._members = [self._init_member(b, Y) for b in range(B)]
+        elif len(self._members) != B:
+            raise ValueError(f"batch size changed from {len(self._members)} to {B} without reset()")
+        U = np.empty((B, N_U))
+        statuses, fallbacks, slacks, clipped = [], np.zeros(B, bool), np.zeros(B), np.zeros(B, bool)
+        iters, t_solve = 0, 0.0
+        for b in range(B):
+            u, st, fb, sl, cl, it, ts = self._step_member(self._members[b], Y[b], R[b])
+            U[b] = u
+            statuses.append(st)
+            fallbacks[b], slacks[b], clipped[b] = fb, sl, cl
+            iters = max(iters, it)
+            t_solve += ts
+        self._k += 1
+        bad = [s for s in statuses if s != "ok"]
+        sat = (U <= self.u_min + 1e-9) | (U >= self.u_max - 1e-9)
+        self._info = MPCStepInfo(
+            saturated=sat[0] if single else sat, status=bad[0] if bad else "ok", fallback=bool(fallbacks.any()),
+            iterations=iters, solve_time=t_solve, statuses=tuple(statuses), fallbacks=fallbacks, slack=slacks,
+            reference_clipped=clipped,
+        )
+        return U[0] if single else U
+
+    def _step_member(self, m, y, r):
+        f = self.form
+        nx = f.nx
+        # 1. measurement update
+        xa = m.xa + self.kalman_gain @ (y - f.y_op - self._Ca @ m.xa)
+        x0, d = xa[:nx], xa[nx:]
+        # 2. targets over the preview
+        refs = self._references(r)
+        ys, xs, us, clipped = f.targets(refs, d)
+        u_prev_dev = m.u_prev - f.u_op
+        theta = f.theta(x0, d, u_prev_dev, ys[1:], us[:-1], xs[-1])
+        # 3. solve
+        res = self._solve(m, theta, x0, d, us)
+        status = res.status
+        z = res.z
+        if status in USABLE and z is not None and not self._valid(z, m.u_prev):
+            status, z = "invalid_solution", None
+        if status in USABLE and z is not None:
+            plan = z[:f.nU].reshape(f.N, N_U) + f.u_op
+            du = self.settings.du_max
+            u = np.clip(np.clip(plan[0], m.u_prev - du, m.u_prev + du), self.u_min, self.u_max)
+            m.plan, m.plan_age = plan, 0
+            slack = float(np.max(z[-N_SLACK:]))
+            fallback = False
+            if status == "ok" and clipped:
+                status = "reference_infeasible"
+            elif status == "inaccurate":
+                status = "inaccurate"
+        else:
+            fallback = True
+            slack = np.nan
+            u = self._fallback(m)
+            self.counters["fallback"] += 1
+        self.counters[status] += 1
+        # 5. time update with the command applied
+        m.xa = self._Aa @ xa + self._Ba @ (u - f.u_op)
+        m.u_prev = u
+        return u, status, fallback, slack, clipped, res.iterations, res.solve_time
+
+    def _solve(self, m, theta, x0, d, us):
+        """One warm-started QP solve for member ``m`` (the backend is set up on the first call)."""
+        qp = self.qp
+        g, lba, uba = qp.vectors(theta)
+        be = m.backend
+        if not getattr(be, "_ready", False):
+            be.setup(qp, g, lba, uba, self._first_guess(x0, d, us))
+            be._ready = True
+        return be.solve(g, lba, uba)
+
+    def _first_guess(self, x0, d, us):
+        """Primal guess for the first solve: the steady-state commands, their predicted states, no slack."""
+        f = self.form
+        U = np.clip(us[:-1] + f.u_op, self.u_min, self.u_max) - f.u_op
+        parts = [U.ravel()]
+        if self.qp_form == "sparse":
+            X, x = [], x0
+            for j in range(f.N):
+                x = f.A @ x + f.B @ U[j] + f.Bd @ d
+                X.append(x)
+            parts.append(np.ravel(X))
+        parts.append(np.zeros(N_SLACK))
+        return np.concatenate(parts)
+
+    def _valid(self, z, u_prev):
+        f = self.form
+        if not np.all(np.isfinite(z)):
+            return False
+        U = z[:f.nU].reshape(f.N, N_U) + f.u_op
+        if np.any(U < self.u_min - _CHECK_TOL) or np.any(U > self.u_max + _CHECK_TOL):
+            return False
+        du = np.diff(np.vstack([u_prev, U]), axis=0)
+        return bool(np.all(np.abs(du) <= self.settings.du_max + _CHECK_TOL))
+
+    def _fallback(self, m):
+        """Shifted previous plan while it lasts, then the safe command; always rate-limited."""
+        if m.plan is not None and m.plan_age + 1 < m.plan.shape[0]:
+            m.plan_age += 1
+            u = m.plan[m.plan_age]
+        else:
+            m.plan = None
+            u = m.u_prev if isinstance(self.safe_command, str) else self.safe_command
+        du = self.settings.du_max
+        u = np.clip(u, m.u_prev - du, m.u_prev + du)
+        return np.clip(u, self.u_min, self.u_max)

@@ -1,0 +1,54 @@
+"""DAQP (dual active-set, dense): the fastest solver for this small dense MPC QP.
+
+``daqp.Model`` is set up once; each step updates ``f`` and the bounds and
+warm-starts from the previous active set. Optional dependency (``pip install daqp``).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from mimo_cmp.controllers.mpc.backends import QPBackend, SolveResult
+
+#: DAQP exit flags (https://darnstrom.github.io/daqp/parameters)
+_EXIT = {1: "ok", 2: "ok", -1: "infeasible", -2: "error", -3: "error", -4: "max_iter", -5: "error",
+         -6: "error", -7: "error"}
+
+
+class DAQPBackend(QPBackend):
+    """The condensed QP solved by DAQP."""
+
+    name = "daqp"
+    DEFAULTS = {"primal_tol": 1e-6, "dual_tol": 1e-12, "iter_limit": 1000, "eps_prox": 0.0}
+
+    def setup(self, form, g, lba, uba, z0=None):
+        import daqp
+
+        self._n = form.n
+        self._bu = np.concatenate([form.ubx, uba])
+        self._bl = np.concatenate([form.lbx, lba])
+        # DAQP uses large finite numbers for missing bounds
+        self._bu = np.where(np.isfinite(self._bu), self._bu, 1e30)
+        self._bl = np.where(np.isfinite(self._bl), self._bl, -1e30)
+        self._finite_u = np.isfinite(uba)
+        self._finite_l = np.isfinite(lba)
+        self._model = daqp.Model()
+        flag, _ = self._model.setup(np.ascontiguousarray(form.H), np.ascontiguousarray(g),
+                                    np.ascontiguousarray(form.Acon), self._bu.copy(), self._bl.copy())
+        if flag < 0:
+            raise RuntimeError(f"DAQP setup failed with exit flag {flag}")
+        self._model.settings = dict(self.settings)
+
+    def _solve(self, g, lba, uba):
+        t0 = time.perf_counter()
+        n = self._n
+        self._bu[n:] = np.where(self._finite_u, uba, 1e30)
+        self._bl[n:] = np.where(self._finite_l, lba, -1e30)
+        self._model.update(f=g, bupper=self._bu, blower=self._bl)
+        x, _, flag, info = self._model.solve()
+        dt = time.perf_counter() - t0
+        status = _EXIT.get(int(flag), "error")
+        z = np.array(x) if status == "ok" else None
+        return SolveResult(z, status, int(info.get("iterations", 0)), dt, f"exitflag {flag}")

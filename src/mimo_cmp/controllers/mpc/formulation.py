@@ -1,0 +1,548 @@
+r"""The linear MPC formulation, written once and shared by every QP backend.
+
+Design model (discrete, sample time ``dt``, deviation variables about the
+model's operating point) with a constant disturbance ``d`` (4 states)::
+
+    x[k+1] = A x[k] + B u[k] + Bd d          y[k] = C x[k] + Cd d
+    d[k+1] = d[k]
+
+``disturbance="output"`` (default): ``Bd = 0``, ``Cd = I`` (a step offset on
+each pressure); ``"input"``: ``Bd = B``, ``Cd = 0`` (a valve offset, in V).
+
+Decision variables (condensed): ``z = [u_0 .. u_{N-1}, s]``, ``4 N`` commands
+(V, deviations) and 10 slacks ``s`` (kPa) shared over the horizon: 4 for the
+chamber pressure limits, 3 + 3 for the two sides of the differential-pressure
+limits of the walls (1,2), (2,3), (3,4). Cost::
+
+    sum_{j=1..N}  |y_j - ys_j|^2_Q  +  sum_{j=0..N-1} |u_j - us_j|^2_R + |u_j - u_{j-1}|^2_S
+    + |x_N - xs_N|^2_P  +  rho * sum(s) + rho2 * |s|^2
+
+``P`` solves the DARE of ``(A, B, C'QC, R)``. ``rho`` is the exact-penalty
+weight (linear), larger than any multiplier the hard problem would have, so
+the slacks are zero whenever the output constraints can be met. Constraints::
+
+    u_min <= u_j <= u_max                         (hard, V)
+    |u_j - u_{j-1}| <= du_max                     (hard, V per sample; u_{-1} = last command)
+    p_j <= p_max + s_p                            (soft, kPa, j = 1..N)
+    |p_{i,j} - p_{i+1,j}| <= dp_max + s_dp        (soft, kPa, j = 1..N)
+    s >= 0
+
+Every step only the vectors change: ``g``, ``lba``, ``uba`` are affine in the
+parameter vector ``theta = [x0, d, u_prev, Ys, Us, xs_N]`` (matrices computed
+once here), so a backend sets the QP up once and then updates vectors.
+
+Condensed and sparse: :class:`MPCFormulation` is the condensed QP (``4 N
++ 10`` variables, 90 at N = 20; constant dense Hessian; dense
+output-constraint rows that grow as ``N^2``). :class:`SparseForm` builds the
+same problem from the same data and the same ``theta`` in simultaneous form
+(``z = [U, X, s]``, model equations as equality rows). The dense active-set
+solvers (DAQP, qpOASES) are fastest on the small condensed QP; OSQP, whose
+cost is a sparse factorisation, is about 2x faster on the sparse one (measured,
+``docs/mpc.md``), so the controller gives each backend the form it is fastest on.
+
+Targets (offset-free tracking): for a set pressure ``r`` and the estimated
+disturbance ``d`` the steady state ``(xs, us)`` solves::
+
+    [I - A  -B] [xs]   [Bd d     ]
+    [  C     0] [us] = [r - Cd d ]
+
+If ``r`` (or the ``us`` it needs) violates a limit, the target is the
+admissible steady state closest to ``r`` (a 4-variable QP, see
+:meth:`MPCFormulation.targets`), and the step is flagged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import scipy.linalg
+
+from mimo_cmp.plants.linear import LinearModel, paper_model
+from mimo_cmp.units import psi_to_kpa
+
+N_U = 4
+N_WALL = 3
+N_SLACK = N_U + 2 * N_WALL
+
+#: Default chamber pressure limit, kPa (5 psi: above the paper's 3.5 psi pre-inflation).
+DEFAULT_P_MAX_KPA = psi_to_kpa(5.0)
+#: Default limit on the pressure difference across a shared wall, kPa (0.5 psi).
+DEFAULT_DP_MAX_KPA = psi_to_kpa(0.5)
+
+
+def _weights(name, v, n=N_U):
+    a = np.array(v, dtype=float).reshape(-1)
+    if a.size == 1:
+        a = np.full(n, a[0])
+    if a.shape != (n,) or not np.all(np.isfinite(a)) or np.any(a < 0):
+        raise ValueError(f"{name} must be a scalar or {n} finite values >= 0, got {v!r}")
+    return a
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Hyperparameters of the linear MPC (validated on construction).
+
+    Parameters
+    ----------
+    horizon : int
+        Prediction and control horizon ``N`` (samples).
+    q_y : float or (4,), 1/kPa^2
+        Weight of the pressure tracking error.
+    r_u : float or (4,), 1/V^2
+        Weight of the command's distance to its steady-state target.
+    r_du : float or (4,), 1/V^2
+        Weight of the command's change per sample.
+    du_max : float, V per sample
+        Hard rate limit on the command.
+    p_max : float, kPa
+        Soft upper limit of every chamber pressure.
+    dp_max : float, kPa
+        Soft limit of ``|p_i - p_{i+1}|`` for adjacent chambers.
+    slack_weight : float
+        Exact-penalty (linear) weight on the slacks, per kPa.
+    slack_quad : float
+        Small quadratic weight on the slacks (keeps the Hessian definite).
+    terminal : {"dare", "none"}
+        Terminal cost.
+    disturbance : {"output", "input"}
+        Disturbance model for offset-free tracking.
+    kf_q_x, kf_q_d : float
+        Kalman filter process noise variances of the model states and of the
+        disturbance (random walk) per sample.
+    kf_r : float, kPa^2
+        Measurement noise variance (default: the sensor's 0.0138 kPa std).
+    """
+
+    horizon: int = 20
+    q_y: float | tuple = 1.0
+    r_u: float | tuple = 1.0
+    r_du: float | tuple = 0.5
+    du_max: float = 1.0
+    p_max: float = DEFAULT_P_MAX_KPA
+    dp_max: float = DEFAULT_DP_MAX_KPA
+    slack_weight: float = 1e3
+    slack_quad: float = 10.0
+    terminal: str = "dare"
+    disturbance: str = "output"
+    kf_q_x: float = 1e-4
+    kf_q_d: float = 1e-2
+    kf_r: float = 0.0138**2
+
+    def __post_init__(self):
+        if not isinstance(self.horizon, (int, np.integer)) or isinstance(self.horizon, bool) or not 1 <= self.horizon <= 500:
+            raise ValueError(f"horizon must be an integer in 1..500, got {self.horizon!r}")
+        for name in ("q_y", "r_u", "r_du"):
+            w = _weights(name, getattr(self, name))
+            object.__setattr__(self, name, tuple(w.tolist()))
+        if not np.any(np.array(self.q_y) > 0):
+            raise ValueError("q_y must have a positive entry")
+        for name, lo_open in (("du_max", True), ("p_max", True), ("dp_max", True), ("slack_weight", True),
+                              ("slack_quad", True), ("kf_q_x", False), ("kf_q_d", True), ("kf_r", True)):
+            v = getattr(self, name)
+            try:
+                v = float(v)
+            except (TypeError, ValueError):
+                raise ValueError(f"{name} must be a number, got {v!r}") from None
+            if not np.isfinite(v) or v < 0 or (lo_open and v == 0):
+                raise ValueError(f"{name} must be finite and {'> 0' if lo_open else '>= 0'}, got {v}")
+            object.__setattr__(self, name, v)
+        if self.terminal not in ("dare", "none"):
+            raise ValueError(f"terminal must be 'dare' or 'none', got {self.terminal!r}")
+        if self.disturbance not in ("output", "input"):
+            raise ValueError(f"disturbance must be 'output' or 'input', got {self.disturbance!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True, eq=False)
+class QPData:
+    """``min 0.5 z'Hz + g'z  s.t.  lbx <= z <= ubx,  lba <= A z <= uba`` (dense arrays).
+
+    ``g``, ``lba``, ``uba`` are the values for one parameter vector; ``H``,
+    ``A``, ``lbx``, ``ubx`` never change.
+    """
+
+    H: np.ndarray
+    g: np.ndarray
+    A: np.ndarray
+    lba: np.ndarray
+    uba: np.ndarray
+    lbx: np.ndarray
+    ubx: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return self.H.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.A.shape[0]
+
+
+class MPCFormulation:
+    """Condensed QP matrices of the linear MPC for one design model.
+
+    Parameters
+    ----------
+    model : LinearModel
+        Design model; continuous (discretised here, zero-order hold) or
+        discrete with ``dt`` equal to the sample time. ``D`` must be 0.
+    settings : MPCSettings
+    dt : float, s
+    u_min, u_max : float, V
+        Absolute command limits.
+    """
+
+    def __init__(self, model: LinearModel, settings: MPCSettings, *, dt: float, u_min: float, u_max: float):
+        if not isinstance(model, LinearModel):
+            raise TypeError(f"model must be a LinearModel, got {type(model).__name__}")
+        if model.n_inputs != N_U or model.n_outputs != N_U:
+            raise ValueError(f"the design model must have 4 inputs and 4 outputs, got {model.n_inputs}, {model.n_outputs}")
+        if model.is_discrete:
+            if abs(model.dt - dt) > 1e-12 * dt:
+                raise ValueError(f"discrete design model has dt {model.dt} s, controller dt {dt} s")
+            dmodel = model
+        else:
+            dmodel = model.discretize(dt)
+        if np.any(dmodel.D != 0):
+            raise ValueError("the design model must be strictly proper (D = 0)")
+        self.model = dmodel
+        self.settings = s = settings
+        self.dt = dt
+        self.N = N = s.horizon
+        A, B, C = dmodel.A, dmodel.B, dmodel.C
+        nx = A.shape[0]
+        self.nx = nx
+        self.u_op = dmodel.u_op.copy()
+        self.y_op = dmodel.y_op.copy()
+        self.u_lo = u_min - self.u_op  # deviation bounds
+        self.u_hi = u_max - self.u_op
+        self.u_min, self.u_max = float(u_min), float(u_max)
+        if s.disturbance == "output":
+            Bd, Cd = np.zeros((nx, N_U)), np.eye(N_U)
+        else:
+            Bd, Cd = B.copy(), np.zeros((N_U, N_U))
+        self.A, self.B, self.C, self.Bd, self.Cd = A, B, C, Bd, Cd
+        Q = np.diag(s.q_y)
+        R = np.diag(s.r_u)
+        S = np.diag(s.r_du)
+
+        # --- predictions X = Phi x0 + Gam U + Psi d  (stacked x_1..x_N) ----------
+        Phi = np.zeros((N * nx, nx))
+        Gam = np.zeros((N * nx, N * N_U))
+        Psi = np.zeros((N * nx, N_U))
+        Ak = np.eye(nx)
+        AkB = []  # A^k B
+        sumAkBd = np.zeros((nx, N_U))
+        for k in range(N):
+            AkB.append(Ak @ B)
+            sumAkBd = sumAkBd + Ak @ Bd
+            Ak = A @ Ak
+            Phi[k * nx:(k + 1) * nx] = Ak
+            Psi[k * nx:(k + 1) * nx] = sumAkBd
+        for k in range(N):  # row block k is x_{k+1}
+            for j in range(k + 1):
+                Gam[k * nx:(k + 1) * nx, j * N_U:(j + 1) * N_U] = AkB[k - j]
+        Cb = np.kron(np.eye(N), C)
+        Phiy, Gamy = Cb @ Phi, Cb @ Gam
+        Psiy = Cb @ Psi + np.tile(Cd, (N, 1))
+        PhiN, GamN, PsiN = Phi[-nx:], Gam[-nx:], Psi[-nx:]
+        self.Phiy, self.Gamy, self.Psiy = Phiy, Gamy, Psiy
+
+        # terminal weight
+        if s.terminal == "dare":
+            Qx = C.T @ Q @ C + 1e-9 * np.eye(nx)
+            Pt = scipy.linalg.solve_discrete_are(A, B, Qx, R + S + 1e-9 * np.eye(N_U))
+            Pt = 0.5 * (Pt + Pt.T)
+        else:
+            Pt = np.zeros((nx, nx))
+        self.P_terminal = Pt
+
+        nU = N * N_U
+        Qb = np.kron(np.eye(N), Q)
+        Rb = np.kron(np.eye(N), R)
+        Sb = np.kron(np.eye(N), S)
+        Dm = np.eye(nU) - np.eye(nU, k=-N_U)  # Delta U = Dm U - E u_prev
+        E = np.zeros((nU, N_U))
+        E[:N_U] = np.eye(N_U)
+        HU = Gamy.T @ Qb @ Gamy + Rb + Dm.T @ Sb @ Dm + GamN.T @ Pt @ GamN
+        n = nU + N_SLACK
+        H = np.zeros((n, n))
+        H[:nU, :nU] = 2.0 * HU
+        H[nU:, nU:] = 2.0 * s.slack_quad * np.eye(N_SLACK)
+        self.H = 0.5 * (H + H.T)
+        self.n = n
+        self.nU = nU
+
+        # --- parameter vector theta = [x0 (nx), d (4), u_prev (4), Ys (4N), Us (4N), xsN (nx)] ---
+        sl = {}
+        o = 0
+        for name, size in (("x0", nx), ("d", N_U), ("u_prev", N_U), ("Ys", nU), ("Us", nU), ("xsN", nx)):
+            sl[name] = slice(o, o + size)
+            o += size
+        self.theta_slices = sl
+        self.n_theta = o
+        G = np.zeros((n, o))
+        G[:nU, sl["x0"]] = 2.0 * (Gamy.T @ Qb @ Phiy + GamN.T @ Pt @ PhiN)
+        G[:nU, sl["d"]] = 2.0 * (Gamy.T @ Qb @ Psiy + GamN.T @ Pt @ PsiN)
+        G[:nU, sl["u_prev"]] = -2.0 * Dm.T @ Sb @ E
+        G[:nU, sl["Ys"]] = -2.0 * Gamy.T @ Qb
+        G[:nU, sl["Us"]] = -2.0 * Rb
+        G[:nU, sl["xsN"]] = -2.0 * GamN.T @ Pt
+        self.G = G
+        self.g0 = np.zeros(n)
+        self.g0[nU:] = s.slack_weight
+
+        # --- general constraints ---------------------------------------------------
+        # rows: rate (nU), pressure upper (4N), dp upper (3N), dp lower (3N)
+        Dadj = np.zeros((N_WALL, N_U))
+        for i in range(N_WALL):
+            Dadj[i, i], Dadj[i, i + 1] = 1.0, -1.0
+        Db = np.kron(np.eye(N), Dadj)
+        m_rate, m_p, m_dp = nU, N * N_U, N * N_WALL
+        m = m_rate + m_p + 2 * m_dp
+        Ac = np.zeros((m, n))
+        Ac[:m_rate, :nU] = Dm
+        r0 = m_rate
+        Ac[r0:r0 + m_p, :nU] = Gamy
+        Ac[r0:r0 + m_p, nU:nU + N_U] = -np.tile(np.eye(N_U), (N, 1))
+        r1 = r0 + m_p
+        Ac[r1:r1 + m_dp, :nU] = Db @ Gamy
+        Ac[r1:r1 + m_dp, nU + N_U:nU + N_U + N_WALL] = -np.tile(np.eye(N_WALL), (N, 1))
+        r2 = r1 + m_dp
+        Ac[r2:r2 + m_dp, :nU] = Db @ Gamy
+        Ac[r2:r2 + m_dp, nU + N_U + N_WALL:] = np.tile(np.eye(N_WALL), (N, 1))
+        self.Acon = Ac
+        self.m = m
+        self.rows = {"rate": slice(0, r0), "p_max": slice(r0, r1), "dp_hi": slice(r1, r2), "dp_lo": slice(r2, m)}
+        # bounds: lba = lba0 + Lm theta, uba = uba0 + Um theta
+        lba0 = np.full(m, -np.inf)
+        uba0 = np.full(m, np.inf)
+        Lm = np.zeros((m, o))
+        Um = np.zeros((m, o))
+        lba0[:r0] = -s.du_max
+        uba0[:r0] = s.du_max
+        Lm[:N_U, sl["u_prev"]] = np.eye(N_U)
+        Um[:N_U, sl["u_prev"]] = np.eye(N_U)
+        free_x0, free_d = Phiy, Psiy  # free response of Y (deviation)
+        uba0[r0:r1] = s.p_max - np.tile(self.y_op, N)
+        Um[r0:r1, sl["x0"]] = -free_x0
+        Um[r0:r1, sl["d"]] = -free_d
+        dp_op = np.tile(Dadj @ self.y_op, N)
+        uba0[r1:r2] = s.dp_max - dp_op
+        Um[r1:r2, sl["x0"]] = -Db @ free_x0
+        Um[r1:r2, sl["d"]] = -Db @ free_d
+        lba0[r2:m] = -s.dp_max - dp_op
+        Lm[r2:m, sl["x0"]] = -Db @ free_x0
+        Lm[r2:m, sl["d"]] = -Db @ free_d
+        self.lba0, self.uba0, self.Lm, self.Um = lba0, uba0, Lm, Um
+        # only the rows with a finite bound need the matrix product
+        self._l_rows = np.flatnonzero(np.isfinite(lba0))
+        self._u_rows = np.flatnonzero(np.isfinite(uba0))
+        self._Lm_f = Lm[self._l_rows]
+        self._Um_f = Um[self._u_rows]
+        self.lbx = np.concatenate([np.tile(self.u_lo, N), np.zeros(N_SLACK)])
+        self.ubx = np.concatenate([np.tile(self.u_hi, N), np.full(N_SLACK, np.inf)])
+
+        # --- steady-state targets --------------------------------------------------
+        M = np.block([[np.eye(nx) - A, -B], [C, np.zeros((N_U, N_U))]])
+        if np.linalg.cond(M) > 1e12:
+            raise ValueError("the design model has a transmission zero at z = 1: no steady-state target")
+        Minv = np.linalg.inv(M)
+        # [xs; us] = Minv [Bd d; r - Cd d]
+        self._T_r = Minv[:, nx:]                      # (nx+4, 4) per unit r (deviation)
+        self._T_d = Minv[:, :nx] @ Bd - Minv[:, nx:] @ Cd
+        self._Dadj = Dadj
+        self._target_qp = None
+
+    # --- per-step vectors --------------------------------------------------------
+    def theta(self, x0, d, u_prev, Ys, Us, xsN) -> np.ndarray:
+        """Stack the parameter vector (all deviation variables; ``Ys``, ``Us`` as (N, 4))."""
+        return np.concatenate([x0, d, u_prev, np.ravel(Ys), np.ravel(Us), xsN])
+
+    def vectors(self, theta):
+        """``g``, ``lba``, ``uba`` for a parameter vector."""
+        g = self.g0 + self.G @ theta
+        lba = self.lba0.copy()
+        uba = self.uba0.copy()
+        lba[self._l_rows] += self._Lm_f @ theta
+        uba[self._u_rows] += self._Um_f @ theta
+        return g, lba, uba
+
+    def qp(self, theta) -> QPData:
+        """The full QP for one parameter vector (for tests and one-off solves)."""
+        g, lba, uba = self.vectors(theta)
+        return QPData(H=self.H, g=g, A=self.Acon, lba=lba, uba=uba, lbx=self.lbx, ubx=self.ubx)
+
+    # --- targets ---------------------------------------------------------------------
+    def admissible(self, r_abs, us_abs, tol=1e-9) -> np.ndarray:
+        """Which rows of ``r_abs`` (k, 4) and ``us_abs`` (k, 4) respect every limit."""
+        s = self.settings
+        ok = np.all(r_abs <= s.p_max + tol, axis=-1)
+        ok &= np.all(np.abs(r_abs @ self._Dadj.T) <= s.dp_max + tol, axis=-1)
+        ok &= np.all((us_abs >= self.u_min - tol) & (us_abs <= self.u_max + tol), axis=-1)
+        return ok
+
+    def targets(self, r_abs, d):
+        """Steady-state targets for set pressures ``r_abs`` (k, 4) kPa and disturbance ``d``.
+
+        Returns
+        -------
+        ys : (k, 4) kPa, deviation
+            Output target (``r`` itself when admissible).
+        xs : (k, nx), us : (k, 4) V deviation
+        clipped : bool
+            Some reference was not admissible and was replaced by the closest
+            admissible steady state.
+        """
+        r_dev = r_abs - self.y_op
+        XU = r_dev @ self._T_r.T + d @ self._T_d.T
+        us = XU[:, self.nx:]
+        ok = self.admissible(r_abs, us + self.u_op)
+        clipped = not bool(np.all(ok))
+        ys = r_dev.copy()
+        if clipped:
+            cache = {}
+            for k in np.flatnonzero(~ok):
+                key = r_abs[k].tobytes()
+                if key not in cache:
+                    cache[key] = self._project(r_abs[k], d)
+                ys[k] = cache[key] - self.y_op
+            XU = ys @ self._T_r.T + d @ self._T_d.T
+        return ys, XU[:, :self.nx], XU[:, self.nx:], clipped
+
+    def _project(self, r_abs, d):
+        """Admissible steady-state output closest to ``r_abs`` (kPa, absolute)."""
+        import osqp
+        import scipy.sparse as sp
+
+        s = self.settings
+        Tu_r = self._T_r[self.nx:]  # us_dev = Tu_r (ys - y_op) + Tu_d d
+        Tu_d = self._T_d[self.nx:]
+        Amat = np.vstack([np.eye(N_U), self._Dadj, Tu_r])
+        u_off = Tu_d @ d - Tu_r @ self.y_op + self.u_op  # us_abs = Tu_r ys_abs + u_off
+        lo = np.concatenate([np.full(N_U, -np.inf), np.full(N_WALL, -s.dp_max), self.u_min - u_off])
+        hi = np.concatenate([np.full(N_U, s.p_max), np.full(N_WALL, s.dp_max), self.u_max - u_off])
+        if self._target_qp is None:
+            solver = osqp.OSQP()
+            solver.setup(P=sp.csc_matrix(2.0 * np.eye(N_U)), q=-2.0 * r_abs, A=sp.csc_matrix(Amat), l=lo, u=hi,
+                         eps_abs=1e-9, eps_rel=1e-9, polishing=True, verbose=False, max_iter=20000)
+            self._target_qp = solver
+        else:
+            self._target_qp.update(q=-2.0 * r_abs, l=lo, u=hi)
+        res = self._target_qp.solve(raise_error=False)
+        y = res.x
+        if y is None or not np.all(np.isfinite(y)):
+            # constraints mutually inconsistent (cannot happen with 0 <= u and p_max > 0): hold 0
+            return np.minimum(np.clip(r_abs, 0.0, s.p_max), s.p_max)
+        return np.asarray(y, dtype=float)
+
+
+def default_design_model() -> LinearModel:
+    """The paper's diagonal model (what the paper designed on)."""
+    return paper_model()
+
+
+class SparseForm:
+    """The same QP in sparse (simultaneous) form: ``z = [U (4N), X (nx N), s (10)]``.
+
+    Built from a :class:`MPCFormulation` (same model, weights, limits and
+    parameter vector ``theta``); the predicted states are variables and the
+    model equations are equality rows. Its optimum is the condensed
+    problem's, so the first move is the same; it trades more variables for a
+    much sparser KKT system, which is what OSQP's factorisation needs.
+    Attributes mirror the condensed formulation (``H``, ``Acon``, ``lbx``,
+    ``ubx``, ``n``, ``nU``, ``m``, ``rows``, :meth:`vectors`).
+    """
+
+    def __init__(self, cf: MPCFormulation):
+        s = cf.settings
+        N, nx, nU = cf.N, cf.nx, cf.nU
+        A, B, C, Bd, Cd = cf.A, cf.B, cf.C, cf.Bd, cf.Cd
+        Q = np.diag(s.q_y)
+        R = np.diag(s.r_u)
+        S = np.diag(s.r_du)
+        nX = N * nx
+        n = nU + nX + N_SLACK
+        self.N, self.nx, self.nU, self.n = N, nx, nU, n
+        self.theta_slices, self.n_theta = cf.theta_slices, cf.n_theta
+        sl = cf.theta_slices
+        iU, iX, iS = slice(0, nU), slice(nU, nU + nX), slice(nU + nX, n)
+        Dm = np.eye(nU) - np.eye(nU, k=-N_U)
+        E = np.zeros((nU, N_U))
+        E[:N_U] = np.eye(N_U)
+        Rb, Sb = np.kron(np.eye(N), R), np.kron(np.eye(N), S)
+        H = np.zeros((n, n))
+        H[iU, iU] = 2.0 * (Rb + Dm.T @ Sb @ Dm)
+        Qx = np.kron(np.eye(N), C.T @ Q @ C)
+        Qx[-nx:, -nx:] += cf.P_terminal
+        H[iX, iX] = 2.0 * Qx
+        H[iS, iS] = 2.0 * s.slack_quad * np.eye(N_SLACK)
+        self.H = 0.5 * (H + H.T)
+        G = np.zeros((n, cf.n_theta))
+        G[iU, sl["Us"]] = -2.0 * Rb
+        G[iU, sl["u_prev"]] = -2.0 * Dm.T @ Sb @ E
+        G[iX, sl["d"]] = 2.0 * np.tile(C.T @ Q @ Cd, (N, 1))
+        G[iX, sl["Ys"]] = -2.0 * np.kron(np.eye(N), C.T @ Q)
+        G[nU + nX - nx:nU + nX, sl["xsN"]] = -2.0 * cf.P_terminal
+        self.G = G
+        self.g0 = np.zeros(n)
+        self.g0[iS] = s.slack_weight
+
+        Dadj = cf._Dadj
+        m_eq, m_rate, m_p, m_dp = nX, nU, N * N_U, N * N_WALL
+        m = m_eq + m_rate + m_p + 2 * m_dp
+        Ac = np.zeros((m, n))
+        lba0, uba0 = np.full(m, -np.inf), np.full(m, np.inf)
+        Lm, Um = np.zeros((m, cf.n_theta)), np.zeros((m, cf.n_theta))
+        # model equations: x_{j+1} - A x_j - B u_j = Bd d  (x_0 given)
+        for j in range(N):
+            r = slice(j * nx, (j + 1) * nx)
+            Ac[r, nU + j * nx:nU + (j + 1) * nx] = np.eye(nx)
+            Ac[r, j * N_U:(j + 1) * N_U] = -B
+            if j > 0:
+                Ac[r, nU + (j - 1) * nx:nU + j * nx] = -A
+            else:
+                Lm[r, sl["x0"]] = A
+            Lm[r, sl["d"]] = Bd
+        Um[:m_eq] = Lm[:m_eq]
+        lba0[:m_eq] = 0.0
+        uba0[:m_eq] = 0.0
+        r0 = m_eq
+        Ac[r0:r0 + m_rate, iU] = Dm
+        lba0[r0:r0 + m_rate] = -s.du_max
+        uba0[r0:r0 + m_rate] = s.du_max
+        Lm[r0:r0 + N_U, sl["u_prev"]] = np.eye(N_U)
+        Um[r0:r0 + N_U, sl["u_prev"]] = np.eye(N_U)
+        r1 = r0 + m_rate
+        Cb = np.kron(np.eye(N), C)
+        Db = np.kron(np.eye(N), Dadj)
+        Ac[r1:r1 + m_p, iX] = Cb
+        Ac[r1:r1 + m_p, nU + nX:nU + nX + N_U] = -np.tile(np.eye(N_U), (N, 1))
+        uba0[r1:r1 + m_p] = s.p_max - np.tile(cf.y_op, N)
+        Um[r1:r1 + m_p, sl["d"]] = -np.tile(Cd, (N, 1))
+        r2 = r1 + m_p
+        dp_op = np.tile(Dadj @ cf.y_op, N)
+        Ac[r2:r2 + m_dp, iX] = Db @ Cb
+        Ac[r2:r2 + m_dp, nU + nX + N_U:nU + nX + N_U + N_WALL] = -np.tile(np.eye(N_WALL), (N, 1))
+        uba0[r2:r2 + m_dp] = s.dp_max - dp_op
+        Um[r2:r2 + m_dp, sl["d"]] = -np.tile(Dadj @ Cd, (N, 1))
+        r3 = r2 + m_dp
+        Ac[r3:m, iX] = Db @ Cb
+        Ac[r3:m, nU + nX + N_U + N_WALL:] = np.tile(np.eye(N_WALL), (N, 1))
+        lba0[r3:m] = -s.dp_max - dp_op
+        Lm[r3:m, sl["d"]] = -np.tile(Dadj @ Cd, (N, 1))
+        self.Acon, self.m = Ac, m
+        self.rows = {"model": slice(0, r0), "rate": slice(r0, r1), "p_max": slice(r1, r2), "dp_hi": slice(r2, r3),
+                     "dp_lo": slice(r3, m)}
+        self.lba0, self.uba0, self.Lm, self.Um = lba0, uba0, Lm, Um
+        self._l_rows = np.flatnonzero(np.isfinite(lba0))
+        self._u_rows = np.flatnonzero(np.isfinite(uba0))
+        self._Lm_f, self._Um_f = Lm[self._l_rows], Um[self._u_rows]
+        self.lbx = np.concatenate([cf.lbx[:nU], np.full(nX, -np.inf), np.zeros(N_SLACK)])
+        self.ubx = np.concatenate([cf.ubx[:nU], np.full(nX, np.inf), np.full(N_SLACK, np.inf)])
+
+    vectors = MPCFormulation.vectors

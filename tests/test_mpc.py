@@ -1,0 +1,283 @@
+"""Linear MPC (mimo_cmp.controllers.mpc): formulation, backends, offset-free tracking,
+differential-pressure limit, failure handling, contract behaviour."""
+
+import numpy as np
+import pytest
+
+from mimo_cmp import metrics
+from mimo_cmp.controllers.mpc import MPC, MPCFormulation, MPCSettings, SparseForm, make_backend
+from mimo_cmp.controllers.mpc.backends import QPBackend, SolveResult
+from mimo_cmp.controllers.pi import IntegralSeparationPI
+from mimo_cmp.plants.linear import paper_model
+from mimo_cmp.sim.scenario import Scenario
+from mimo_cmp.sim.simulator import simulate
+from mimo_cmp.studies import mpc_benchmark as bench
+from mimo_cmp.units import kpa_to_psi, psi_to_kpa
+
+SSE_SPEC_PSI = 0.02
+#: tolerance on the differential-pressure limit (what the soft constraint may leave), psi
+DP_TOL_PSI = 0.02
+
+
+@pytest.fixture(scope="module")
+def lin_model(default_plant):
+    return bench.design_model_linearised(default_plant)
+
+
+# --- backends agree -------------------------------------------------------------------
+TIGHT = {
+    "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "max_iter": 200000},
+    "daqp": {},
+    "cvxpy:osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "max_iter": 200000},
+    "cvxpy:clarabel": {},
+    "casadi:qpoases": {},
+    "casadi:osqp": {"osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "max_iter": 200000,
+                             "verbose": False}},
+}
+
+
+def _available(name):
+    try:
+        make_backend(name, TIGHT[name])
+    except (ImportError, ValueError):
+        return False
+    return True
+
+
+BACKENDS = [b for b in TIGHT if _available(b)]
+
+
+agreement_cases = bench.agreement_cases
+
+
+@pytest.mark.parametrize("model_name", ["paper", "linearised"])
+def test_backends_agree_on_first_move(model_name, lin_model):
+    model = paper_model() if model_name == "paper" else lin_model
+    form = MPCFormulation(model, MPCSettings(horizon=20), dt=0.01, u_min=0.0, u_max=10.0)
+    sparse = SparseForm(form)
+    assert len(BACKENDS) >= 4, BACKENDS
+    worst = 0.0
+    active_seen = set()
+    for name, theta in agreement_cases(form):
+        g, lba, uba = form.vectors(theta)
+        moves = {}
+        for be_name in BACKENDS:
+            be = make_backend(be_name, TIGHT[be_name])
+            be.setup(form, g, lba, uba, None)
+            res = be.solve(g, lba, uba)
+            assert res.status == "ok", (name, be_name, res.status, res.native_status)
+            moves[be_name] = res.z[:4] + form.u_op
+        for be_name in ("osqp", "cvxpy:clarabel"):  # the sparse (simultaneous) form of the same QP
+            if be_name in BACKENDS:
+                gs, ls, us_ = sparse.vectors(theta)
+                be = make_backend(be_name, TIGHT[be_name])
+                be.setup(sparse, gs, ls, us_, None)
+                res = be.solve(gs, ls, us_)
+                assert res.status == "ok", (name, be_name, "sparse", res.status)
+                moves[be_name + " sparse"] = res.z[:4] + form.u_op
+        ref = moves["daqp"] if "daqp" in moves else moves[BACKENDS[0]]
+        for be_name, u0 in moves.items():
+            err = float(np.max(np.abs(u0 - ref)))
+            worst = max(worst, err)
+            assert err < 1e-3, (name, be_name, u0, ref)
+        # which constraints are active in this case (reference solution)
+        z = make_backend("daqp" if "daqp" in BACKENDS else BACKENDS[0], {})
+        z.setup(form, g, lba, uba)
+        zz = z.solve(g, lba, uba).z
+        Az = form.Acon @ zz
+        for row_name, sl in form.rows.items():
+            if np.any(np.abs(Az[sl] - uba[sl]) < 1e-6) or np.any(np.abs(Az[sl] - lba[sl]) < 1e-6):
+                active_seen.add(row_name)
+        if np.any(np.abs(zz[:form.nU] - form.lbx[:form.nU]) < 1e-6) or np.any(
+                np.abs(zz[:form.nU] - form.ubx[:form.nU]) < 1e-6):
+            active_seen.add("u_bounds")
+    # the set of states exercises every kind of constraint
+    assert {"rate", "p_max", "u_bounds"} <= active_seen, active_seen
+    assert ({"dp_hi", "dp_lo"} & active_seen), active_seen
+
+
+# --- offset-free tracking on the nonlinear plant -------------------------------------
+SET_PSI = (0.5, 1.0, 1.5, 2.0)
+
+
+def test_offset_free_on_nonlinear_plant_with_paper_model(default_plant):
+    """MPC designed on the paper's diagonal model: every all-zone set pressure 0.5-2 psi within 0.02 psi."""
+    ctrl = MPC(backend="osqp").design(paper_model())
+    scs = [Scenario.step_psi(before_psi=[0.0] * 4, after_psi=[sp] * 4, duration=3.0, seed=3, name=f"{sp}")
+           for sp in SET_PSI]
+    res = simulate(default_plant, ctrl, scs)
+    sse = kpa_to_psi(metrics.steady_state_error(res, window=1.0))
+    assert np.all(sse < SSE_SPEC_PSI), sse
+    # and the model error is real: without the disturbance estimate there would be an offset
+    assert not res.fallback.any()
+
+
+# --- differential-pressure limit ------------------------------------------------------
+def test_dp_limit_pi_exceeds_mpc_keeps(default_plant, lin_model):
+    sc = bench.dp_scenario()
+    dp_max_psi = kpa_to_psi(bench.DP_MAX_KPA)
+    # the final state respects the limit
+    assert np.all(np.abs(np.diff(kpa_to_psi(sc.setpoints[-1]))) <= dp_max_psi)
+    res_pi = simulate(default_plant, IntegralSeparationPI.paper_table2(), sc)
+    res_mpc = simulate(default_plant, MPC(backend="osqp", dp_max=bench.DP_MAX_KPA).design(lin_model), sc)
+    dp_pi = kpa_to_psi(np.max(np.abs(np.diff(res_pi.p, axis=-1))))
+    dp_mpc = kpa_to_psi(np.max(np.abs(np.diff(res_mpc.p, axis=-1))))
+    assert dp_pi > dp_max_psi + 0.1, dp_pi  # the PI's transient overstresses a wall
+    assert dp_mpc <= dp_max_psi + DP_TOL_PSI, dp_mpc
+    sse = kpa_to_psi(metrics.steady_state_error(res_mpc))
+    assert np.all(sse < SSE_SPEC_PSI), sse
+
+
+# --- failure handling ---------------------------------------------------------------------
+def test_infeasible_reference_is_flagged_and_safe(default_plant, lin_model):
+    """A set pressure above the pressure limit: no exception, flagged, pressures held at the limit."""
+    p_max = psi_to_kpa(3.0)
+    ctrl = MPC(backend="osqp", p_max=p_max).design(lin_model)
+    sc = Scenario.step_psi(before_psi=[2.5] * 4, after_psi=[3.5] * 4, duration=2.0)
+    res = simulate(default_plant, ctrl, sc)
+    assert set(res.status[5:]) == {"reference_infeasible"}
+    assert np.all(np.isfinite(res.u))
+    assert kpa_to_psi(res.p.max()) <= 3.0 + DP_TOL_PSI
+    assert kpa_to_psi(res.p[-50:].mean()) > 3.0 - 0.05  # it goes to the limit, not somewhere else
+    assert ctrl.info.reference_clipped.all()
+
+
+class _Failing(QPBackend):
+    """A backend that fails on chosen calls (to test the fallback chain)."""
+
+    name = "failing"
+
+    def __init__(self, inner, fail_from, status="max_iter"):
+        super().__init__()
+        self.inner, self.fail_from, self.status, self.calls = inner, fail_from, status, 0
+
+    def setup(self, form, g, lba, uba, z0=None):
+        self.inner.setup(form, g, lba, uba, z0)
+
+    def _solve(self, g, lba, uba):
+        self.calls += 1
+        if self.calls >= self.fail_from:
+            if self.status == "raise":
+                raise RuntimeError("solver crashed")
+            return SolveResult(None, self.status, 7, 0.0, "injected")
+        return self.inner.solve(g, lba, uba)
+
+
+@pytest.mark.parametrize("status", ["max_iter", "infeasible", "raise"])
+def test_failed_solves_fall_back_shifted_plan_then_hold(status):
+    ctrl = MPC(backend="osqp", horizon=10).design(paper_model())
+    y0 = psi_to_kpa(np.full(4, 1.0))
+    ctrl.reset(y0=y0, u0=y0 / 10)
+    r = y0 + 3.0
+    ctrl.step(y0, r)  # first step solves (and sets up the instance)
+    m = ctrl._members[0]
+    m.backend = _Failing(m.backend, fail_from=1, status=status)
+    plan = m.plan.copy()
+    us = []
+    for k in range(15):
+        u = ctrl.step(y0, r)
+        us.append(u)
+        assert ctrl.info.fallback
+        assert ctrl.info.status == ("error" if status == "raise" else status)
+        assert np.all(np.isfinite(u)) and np.all((u >= 0) & (u <= 10))
+    us = np.array(us)
+    np.testing.assert_allclose(us[:9], plan[1:10], atol=1e-12)  # shifted previous plan ...
+    np.testing.assert_allclose(us[9:], np.broadcast_to(plan[9], (6, 4)), atol=1e-12)  # ... then hold
+    assert ctrl.counters["fallback"] == 15
+
+
+def test_real_iteration_limit_is_reported(default_plant):
+    """OSQP with a tiny iteration limit: status max_iter, fallback, counted in the SimResult."""
+    ctrl = MPC(backend="osqp", solver_settings={"max_iter": 2, "check_termination": 1}).design(paper_model())
+    sc = Scenario.step_psi(before_psi=[1.0] * 4, after_psi=[1.5] * 4, duration=0.3)
+    res = simulate(default_plant, ctrl, sc)
+    assert "max_iter" in set(res.status)
+    assert res.fallback.sum() == ctrl.counters["fallback"] > 0
+    assert np.all(np.isfinite(res.u))
+    assert np.all(np.abs(np.diff(res.u, axis=0)) <= ctrl.settings.du_max + 1e-9)
+
+
+# --- contract behaviour -----------------------------------------------------------------------
+def test_contract_bumpless_batch_reset_reproduces(default_plant):
+    ctrl = MPC(backend="osqp").design(paper_model())
+    # inside the wall limit (0.5 psi): a held profile that violates it is not held, it is corrected
+    y0 = psi_to_kpa(np.array([1.0, 1.3, 1.6, 1.2]))
+    u0 = y0 / 10.0
+    ctrl.reset(y0=y0, u0=u0)
+    u = ctrl.step(y0, y0)
+    assert u.shape == (4,)
+    np.testing.assert_allclose(u, u0, atol=1e-4)  # holds the plant where it is
+    ctrl.reset(y0=np.tile(y0, (3, 1)), u0=np.tile(u0, (3, 1)))
+    ub = ctrl.step(np.tile(y0, (3, 1)), np.tile(y0 + 1.0, (3, 1)))
+    assert ub.shape == (3, 4) and np.all(np.isfinite(ub))
+    assert ctrl.info.saturated.shape == (3, 4) and len(ctrl.info.statuses) == 3
+    with pytest.raises(ValueError):
+        ctrl.step(np.zeros(3), np.zeros(3))
+    with pytest.raises(ValueError):
+        ctrl.step(np.full((3, 4), np.nan), np.zeros((3, 4)))
+    sc = Scenario.step_psi(before_psi=[0.5] * 4, after_psi=[1.0, 1.2, 1.2, 1.0], duration=0.5)
+    a = simulate(default_plant, ctrl, sc)
+    b = simulate(default_plant, ctrl, sc)
+    np.testing.assert_array_equal(a.u, b.u)
+
+
+def test_preview_moves_before_the_step():
+    """With the recipe known, the MPC starts moving before the set pressure changes."""
+    sc = Scenario(2.0, [0.0, 0.5], psi_to_kpa(np.array([[1.0] * 4, [1.5] * 4])), p0=psi_to_kpa(np.full(4, 1.0)))
+    y0 = sc.p0
+    u_prev, u_no = [], []
+    for preview in (True, False):
+        c = MPC(backend="osqp").design(paper_model())
+        if preview:
+            c.set_preview(sc)
+        c.reset(y0=y0, u0=y0 / 10)
+        us = [c.step(y0, sc.reference()[k]) for k in range(50)]
+        (u_prev if preview else u_no).extend(us)
+    assert np.max(np.abs(np.array(u_prev[40:]) - y0 / 10)) > 1e-2  # anticipates
+    assert np.max(np.abs(np.array(u_no) - y0 / 10)) < 1e-3  # does not
+
+
+def test_bad_hyperparameters():
+    with pytest.raises(ValueError):
+        MPC(horizon=0)
+    with pytest.raises(ValueError):
+        MPC(dp_max=-1.0)
+    with pytest.raises(ValueError):
+        MPC(backend="nope")
+    with pytest.raises(ValueError):
+        MPC(solver_settings={"eps_absolute": 1e-3})
+    with pytest.raises(ValueError):
+        MPC(not_a_setting=1)
+
+
+# --- nonlinear MPC ----------------------------------------------------------------------------------
+def test_nmpc_bumpless_and_tracks_a_step(default_plant):
+    """NMPC (CasADi + IPOPT on the head equations): holds bumplessly, then moves towards a new set pressure."""
+    pytest.importorskip("casadi")
+    from mimo_cmp.controllers.mpc.nmpc import NMPC
+
+    ctrl = NMPC(head=default_plant, horizon=8)
+    y0 = psi_to_kpa(np.full(4, 1.0))
+    ctrl.reset(y0=y0, u0=y0 / 10)
+    np.testing.assert_allclose(ctrl.step(y0, y0), y0 / 10, atol=1e-4)
+    sc = Scenario.step_psi(before_psi=[1.0] * 4, after_psi=[1.2, 1.3, 1.3, 1.2], duration=0.25)
+    res = simulate(default_plant, ctrl, sc)
+    assert set(res.status) == {"ok"} and not res.fallback.any()
+    assert np.all(np.abs(np.diff(res.u, axis=0)) <= ctrl.settings.du_max + 1e-9)
+    moved = kpa_to_psi(res.p[-1] - res.p[0])
+    assert np.all(moved > 0.1), moved
+
+
+def test_dompc_baseline_matches_daqp():
+    """do-mpc (external baseline, optional) solving the same linear MPC gives the same moves."""
+    pytest.importorskip("do_mpc")
+    from mimo_cmp.controllers.mpc.dompc_baseline import DoMPCBaseline
+
+    y0 = psi_to_kpa(np.full(4, 1.0))
+    r = y0 + np.array([2.0, 1.0, 0.5, 0.0])
+    moves = []
+    for c in (DoMPCBaseline(horizon=10).design(paper_model()), MPC(backend="daqp", horizon=10).design(paper_model())):
+        c.reset(y0=y0, u0=y0 / 10)
+        moves.append(np.array([c.step(y0, r) for _ in range(3)]))
+        assert c.info.status == "ok"
+    np.testing.assert_allclose(moves[0], moves[1], atol=1e-3)
