@@ -25,15 +25,8 @@ def lin_model(default_plant):
 
 
 # --- backends agree -------------------------------------------------------------------
-TIGHT = {
-    "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "max_iter": 200000},
-    "daqp": {},
-    "cvxpy:osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "max_iter": 200000},
-    "cvxpy:clarabel": {},
-    "casadi:qpoases": {},
-    "casadi:osqp": {"osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "max_iter": 200000,
-                             "verbose": False}},
-}
+# tight solver settings, the same the mpc_benchmark study uses for its agreement table
+from mimo_cmp.studies.mpc_benchmark import AGREEMENT_SETTINGS as TIGHT  # noqa: E402
 
 
 def _available(name):
