@@ -433,6 +433,16 @@ def _loop_gains(decoupled: LinearModel, W):
     return d
 
 
+def design_frequency(name, omega, dt):
+    """Validate an optional design frequency, rad/s: ``None`` or in ``(0, pi/dt)``."""
+    if omega is None:
+        return None
+    omega = float(omega)
+    if not (np.isfinite(omega) and 0 < omega < np.pi / dt):
+        raise ValueError(f"{name} must be in (0, pi/dt) = (0, {np.pi / dt:.4g}) rad/s, got {omega}")
+    return omega
+
+
 class StaticDecoupler(PrecompensatedPI):
     """Constant decoupler ``P`` and diagonal PI loops.
 
@@ -450,11 +460,7 @@ class StaticDecoupler(PrecompensatedPI):
 
     def __init__(self, *, omega_c=None, **kw):
         super().__init__(**kw)
-        if omega_c is not None:
-            omega_c = float(omega_c)
-            if not (np.isfinite(omega_c) and 0 < omega_c < np.pi / self.dt):
-                raise ValueError(f"omega_c must be in (0, pi/dt) = (0, {np.pi / self.dt:.4g}) rad/s, got {omega_c}")
-        self.omega_c = omega_c
+        self.omega_c = design_frequency("omega_c", omega_c, self.dt)
 
     def design(self, model):
         X = static_decoupler_matrix(model, self.dt, self.omega_c)

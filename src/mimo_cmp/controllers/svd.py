@@ -34,6 +34,7 @@ from mimo_cmp.controllers.decoupling import (
     Precompensator,
     PrecompensatedPI,
     _freq_point,
+    design_frequency,
     discrete_design_model,
     series,
 )
@@ -96,11 +97,7 @@ class SVDController(PrecompensatedPI):
 
     def __init__(self, *, omega=None, **kw):
         super().__init__(**kw)
-        if omega is not None:
-            omega = float(omega)
-            if not (np.isfinite(omega) and 0 < omega < np.pi / self.dt):
-                raise ValueError(f"omega must be in (0, pi/dt) = (0, {np.pi / self.dt:.4g}) rad/s, got {omega}")
-        self.omega = omega
+        self.omega = design_frequency("omega", omega, self.dt)
 
     def design(self, model):
         md = discrete_design_model(model, self.dt)
