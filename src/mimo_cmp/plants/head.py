@@ -140,7 +140,7 @@ class _CasadiOps:
 NUMPY = _NumpyOps()
 
 
-def dynamics(x, u, prm, ops=NUMPY):
+def dynamics(x, u, prm, ops=NUMPY, dist=None):
     """Right-hand side ``dx/dt = f(x, u)`` of the nonlinear head.
 
     Parameters
@@ -154,22 +154,40 @@ def dynamics(x, u, prm, ops=NUMPY):
         or :func:`casadi_params` (CasADi).
     ops : backend shim
         ``NUMPY`` (default) or the object made by :func:`casadi_ops`.
+    dist : namespace, optional
+        Exogenous disturbances (NumPy only; see :mod:`mimo_cmp.sim.events`), each
+        ``(..., 4)`` broadcastable against ``x[..., :4]`` or ``None``: ``valve_scale``
+        and ``fill_scale`` (factors on ``K`` and ``fill_max``, supply drop), ``leak``
+        (cm^3/s per kPa: extra outflow ``leak * p``), ``pad_volume`` (cm^3 taken from
+        each chamber by the pad) and ``pad_rate`` (cm^3/s, its time derivative).
+        ``None`` (default): the undisturbed head.
 
     Returns
     -------
     dx : same kind and shape as ``x``, kPa/s and cm^3/s
     """
     p, p_valve, lag_states, volume_states = ops.split(x)
+    valve_gain, fill_max = prm.valve_gain, prm.fill_max
+    if dist is not None:
+        if dist.valve_scale is not None:
+            valve_gain = valve_gain * dist.valve_scale
+            fill_max = fill_max * dist.fill_scale
 
     # valve, creep and walls are first-order lags towards these targets
-    target = ops.cat([prm.valve_gain * u, prm.creep_gain * p,
+    target = ops.cat([valve_gain * u, prm.creep_gain * p,
                       prm.wall_max * ops.tanh(ops.wall_dp(p) / prm.wall_psat)])
     d_lag = (target - lag_states) / prm.lag_tau
 
-    q = ops.clip((p_valve - p) / prm.resistance, prm.neg_vent_max, prm.fill_max)
+    q = ops.clip((p_valve - p) / prm.resistance, prm.neg_vent_max, fill_max)
     p_abs = p + prm.p_atm
     volume = prm.volume + prm.compliance * p + ops.volume_gain(volume_states)
     d_volume_other = ops.volume_gain(ops.part(d_lag, slice(4, 11)))
+    if dist is not None:
+        if dist.leak is not None:
+            q = q - dist.leak * p
+        if dist.pad_volume is not None:
+            volume = volume - dist.pad_volume
+            d_volume_other = d_volume_other - dist.pad_rate
     d_p = (prm.p_atm * q - p_abs * d_volume_other) / (volume + p_abs * prm.compliance)
     return ops.cat([d_p, d_lag])
 

@@ -57,6 +57,8 @@ class Scenario:
         Controller sample time.
     name : str
         Identifier used in tables.
+    events : sequence of Event, optional
+        Disturbances and faults during the run (:mod:`mimo_cmp.sim.events`).
     """
 
     duration: float
@@ -66,8 +68,16 @@ class Scenario:
     seed: int = 0
     dt: float = 0.01
     name: str = "scenario"
+    events: tuple = ()
 
     def __post_init__(self):
+        from mimo_cmp.sim.events import check_events
+
+        events = check_events(self.events)
+        for e in events:
+            if e.t_start >= float(self.duration):
+                raise ValueError(f"event {e!r} starts at or after the end of the scenario ({self.duration} s)")
+        object.__setattr__(self, "events", events)
         dur = float(self.duration)
         dt = float(self.dt)
         if not (np.isfinite(dur) and dur > 0):
@@ -103,7 +113,7 @@ class Scenario:
 
     def with_seed(self, seed: int) -> "Scenario":
         """Same scenario, other noise seed."""
-        return Scenario(self.duration, self.times, self.setpoints, self.p0, seed, self.dt, self.name)
+        return Scenario(self.duration, self.times, self.setpoints, self.p0, seed, self.dt, self.name, self.events)
 
     def to_dict(self) -> dict:
         """Plain description for manifests (kPa, s)."""
@@ -115,10 +125,11 @@ class Scenario:
             "setpoints_kpa": self.setpoints.tolist(),
             "p0_kpa": self.p0.tolist(),
             "seed": self.seed,
+            "events": [e.to_dict() for e in self.events],
         }
 
     @classmethod
-    def step_psi(cls, *, before_psi, after_psi, t_step=0.0, duration=5.0, seed=0, dt=0.01, name="step"):
+    def step_psi(cls, *, before_psi, after_psi, t_step=0.0, duration=5.0, seed=0, dt=0.01, name="step", events=()):
         """A single step of the set pressures, given in psi.
 
         Parameters
@@ -128,9 +139,10 @@ class Scenario:
         t_step : float, s
             When the step happens (0: the plant starts at ``before`` and the
             step is applied at the first sample).
+        events : sequence of Event, optional
         """
         before = psi_to_kpa(np.asarray(before_psi, dtype=float))
         after = psi_to_kpa(np.asarray(after_psi, dtype=float))
         if t_step == 0:
-            return cls(duration, [0.0], [after], p0=before, seed=seed, dt=dt, name=name)
-        return cls(duration, [0.0, t_step], [before, after], p0=before, seed=seed, dt=dt, name=name)
+            return cls(duration, [0.0], [after], p0=before, seed=seed, dt=dt, name=name, events=events)
+        return cls(duration, [0.0, t_step], [before, after], p0=before, seed=seed, dt=dt, name=name, events=events)

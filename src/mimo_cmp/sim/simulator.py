@@ -10,6 +10,11 @@ At every sample ``t_k = k dt``:
    (zero-order hold) by ``n_substeps`` classical Runge-Kutta steps (default
    2, i.e. 5 ms at dt = 10 ms; the fastest plant mode is about 9 ms).
 
+A scenario's events (:mod:`mimo_cmp.sim.events`) act in steps 1 (sensor
+freeze and dropout change the reading), 3 (a stuck valve keeps its previous
+command) and 4 (supply drop, leak and pad load change the equations, held
+over the sample; the pad volume moves linearly within it).
+
 A batch of runs (different parameter sets and/or noise seeds) is simulated
 in one vectorised call: states have shape ``(B, 15)`` and the controller is
 stepped once per sample for the whole batch, never in a Python loop over runs.
@@ -25,6 +30,7 @@ from __future__ import annotations
 
 import time as _time
 from collections.abc import Sequence
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -32,11 +38,12 @@ from mimo_cmp.controllers.base import Controller
 from mimo_cmp.plants.actuators import ValveDeadband, measure, saturate_command
 from mimo_cmp.plants.head import SL_P, dynamics, prepare, steady_state
 from mimo_cmp.plants.params import Plant
+from mimo_cmp.sim.events import EventSchedule
 from mimo_cmp.sim.result import SimResult
 from mimo_cmp.sim.scenario import Scenario
 
 
-def rk4(x, u, prm, h, n):
+def rk4(x, u, prm, h, n, dist=None):
     """Integrate the head ``n`` RK4 steps of ``h`` seconds with ``u`` held.
 
     Parameters
@@ -46,6 +53,9 @@ def rk4(x, u, prm, h, n):
     prm : namespace from :func:`~mimo_cmp.plants.head.prepare`
     h : float, s
     n : int
+    dist : namespace, optional
+        Disturbances held over the ``n h`` seconds (see :func:`~mimo_cmp.plants.head.dynamics`),
+        except ``pad_volume``, which is the value at the start and moves at ``pad_rate``.
 
     Returns
     -------
@@ -53,11 +63,18 @@ def rk4(x, u, prm, h, n):
     """
     h2 = 0.5 * h
     h6 = h / 6.0
-    for _ in range(n):
-        k1 = dynamics(x, u, prm)
-        k2 = dynamics(x + h2 * k1, u, prm)
-        k3 = dynamics(x + h2 * k2, u, prm)
-        k4 = dynamics(x + h * k3, u, prm)
+    if dist is None or dist.pad_volume is None:
+        d1 = d2 = d4 = dist
+    for i in range(n):
+        if dist is not None and dist.pad_volume is not None:
+            v0, rate = dist.pad_volume, dist.pad_rate
+            d1 = SimpleNamespace(**{**vars(dist), "pad_volume": v0 + (i * h) * rate})
+            d2 = SimpleNamespace(**{**vars(dist), "pad_volume": v0 + (i * h + h2) * rate})
+            d4 = SimpleNamespace(**{**vars(dist), "pad_volume": v0 + (i * h + h) * rate})
+        k1 = dynamics(x, u, prm, dist=d1)
+        k2 = dynamics(x + h2 * k1, u, prm, dist=d2)
+        k3 = dynamics(x + h2 * k2, u, prm, dist=d2)
+        k4 = dynamics(x + h * k3, u, prm, dist=d4)
         x = x + h6 * (k1 + 2.0 * (k2 + k3) + k4)
     return x
 
@@ -152,6 +169,10 @@ def simulate(plant, controller: Controller, scenario, *, seeds=None,
     ref = np.stack([sc.reference(t) for sc in scenarios], axis=1)  # (n, B, 4)
     x, u0 = steady_state(np.stack([sc.p0 for sc in scenarios]), prm)
     noise = noise_matrix(seed_list, n, sen.noise_std)
+    ev = EventSchedule.build([sc.events for sc in scenarios], t, scenario.dt)
+    dist = None
+    if ev.physical:
+        dist = SimpleNamespace(valve_scale=None, fill_scale=None, leak=None, pad_volume=None, pad_rate=None)
 
     y_rec = np.empty((n, B, 4))
     p_rec = np.empty((n, B, 4))
@@ -170,6 +191,11 @@ def simulate(plant, controller: Controller, scenario, *, seeds=None,
     for k in range(n):
         p_true = x[:, SL_P]
         y = measure(p_true, noise[k], sen)
+        if ev.freeze is not None:
+            # a frozen sensor repeats what it read on the sample before (the value at t_start stays)
+            y = np.where(ev.freeze[k], y_rec[k - 1] if k > 0 else y, y)
+        if ev.dropout is not None:
+            y = np.where(ev.dropout[k], ev.dropout_value[k], y)
         t0 = _time.perf_counter()
         u = controller.step(y, ref[k])
         step_time[k] = _time.perf_counter() - t0
@@ -177,6 +203,9 @@ def simulate(plant, controller: Controller, scenario, *, seeds=None,
         if u.shape != (B, 4):
             raise ValueError(f"{type(controller).__name__}.step returned shape {u.shape}, expected {(B, 4)}")
         u_valve = valve(saturate_command(u, act))
+        if ev.stick is not None:
+            # a stuck valve keeps what it acted on during the previous sample
+            u_valve = np.where(ev.stick[k], uv_rec[k - 1] if k > 0 else u0_da, u_valve)
         y_rec[k] = y
         p_rec[k] = p_true
         u_rec[k] = u
@@ -189,7 +218,15 @@ def simulate(plant, controller: Controller, scenario, *, seeds=None,
             fallback[k] = bool(info.fallback)
         else:
             status[k] = "ok"
-        x = rk4(x, u_valve, prm, h, n_substeps)
+        if dist is not None:
+            if ev.valve_scale is not None:
+                dist.valve_scale, dist.fill_scale = ev.valve_scale[k], ev.fill_scale[k]
+            if ev.leak is not None:
+                dist.leak = ev.leak[k]
+            if ev.pad_volume is not None:
+                dist.pad_volume = ev.pad_volume[k]
+                dist.pad_rate = (ev.pad_volume[k + 1] - ev.pad_volume[k]) / scenario.dt
+        x = rk4(x, u_valve, prm, h, n_substeps, dist)
         if not np.all(np.isfinite(x)):
             raise FloatingPointError(f"plant state became non-finite at t = {t[k]:.3f} s")
         if progress is not None and k % 100 == 0:
