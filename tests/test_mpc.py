@@ -274,3 +274,92 @@ def test_dompc_baseline_matches_daqp():
         moves.append(np.array([c.step(y0, r) for _ in range(3)]))
         assert c.info.status == "ok"
     np.testing.assert_allclose(moves[0], moves[1], atol=1e-3)
+
+
+# --- fast paths (issue 5): same problem, fewer operations per step ----------------------------------
+@pytest.mark.parametrize("form_name", ["condensed", "sparse"])
+def test_held_reference_map_gives_the_same_qp_vectors(form_name, lin_model):
+    """For a held, admissible reference the 31-number parameter phi gives the vectors theta gives."""
+    form = MPCFormulation(lin_model, MPCSettings(horizon=12), dt=0.01, u_min=0.0, u_max=10.0)
+    qp = SparseForm(form) if form_name == "sparse" else form
+    red = qp.reduced(form.held_reference_map())
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        x0, d = rng.normal(size=form.nx), rng.normal(scale=0.5, size=4)
+        u_prev = rng.uniform(0.5, 2.0, 4)
+        r = psi_to_kpa(rng.uniform(0.8, 1.2, 4))
+        ys, xs, us, clipped = form.targets(np.broadcast_to(r, (form.N + 1, 4)), d)
+        assert not clipped
+        theta = form.theta(x0, d, u_prev - form.u_op, ys[1:], us[:-1], xs[-1])
+        phi = np.concatenate([x0, d, u_prev - form.u_op, r - form.y_op])
+        np.testing.assert_allclose(form.held_reference_map() @ phi, theta, rtol=0, atol=1e-9)
+        for a, b in zip(red.vectors(phi), qp.vectors(theta)):
+            np.testing.assert_array_equal(np.isfinite(a), np.isfinite(b))  # infinite bounds stay infinite
+            fin = np.isfinite(b)
+            np.testing.assert_allclose(a[fin], b[fin], rtol=1e-12, atol=1e-9)
+
+
+def test_fast_and_general_step_give_the_same_commands(default_plant, lin_model):
+    """The controller's held-reference path and the targets/theta path apply the same commands."""
+    sc = Scenario.step_psi(before_psi=[1.0] * 4, after_psi=[1.2, 1.3, 1.3, 1.2], duration=0.3, seed=1)
+    fast = MPC(backend="daqp").design(lin_model)
+    slow = MPC(backend="daqp").design(lin_model)
+    slow._held_target_ok = lambda r, d: False  # force the general path every step
+    a, b = simulate(default_plant, fast, sc), simulate(default_plant, slow, sc)
+    assert set(a.status) == {"ok"}
+    np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("form_name", ["condensed", "sparse"])
+def test_shift_indices_move_the_plan_one_sample(form_name, lin_model):
+    """Shifted solution: commands one stage earlier (last repeated), slacks kept; the shifted
+    states of the sparse form obey the model from the new initial state x_1."""
+    form = MPCFormulation(lin_model, MPCSettings(horizon=6), dt=0.01, u_min=0.0, u_max=10.0)
+    qp = SparseForm(form) if form_name == "sparse" else form
+    zi, ri = qp.shift_indices()
+    assert zi.shape == (qp.n,) and ri.shape == (qp.m,)
+    N, nU = form.N, form.nU
+    rng = np.random.default_rng(1)
+    U = rng.normal(size=(N, 4))
+    x0 = rng.normal(size=form.nx)
+    X, x = [], x0
+    for j in range(N):
+        x = form.A @ x + form.B @ U[j]
+        X.append(x)
+    s = rng.uniform(size=10)
+    z = np.concatenate([U.ravel(), np.ravel(X), s]) if form_name == "sparse" else np.concatenate([U.ravel(), s])
+    zs = z[zi]
+    np.testing.assert_array_equal(zs[:nU].reshape(N, 4), np.vstack([U[1:], U[-1:]]))
+    np.testing.assert_array_equal(zs[-10:], s)
+    for name, sl in qp.rows.items():  # each row block moves one stage earlier within itself
+        w = (sl.stop - sl.start) // N
+        np.testing.assert_array_equal(ri[sl][:-w], np.arange(sl.start + w, sl.stop))
+    if form_name == "sparse":
+        theta = form.theta(X[0], np.zeros(4), U[0], np.zeros((N, 4)), np.zeros((N, 4)), np.zeros(form.nx))
+        _, lba, _ = qp.vectors(theta)
+        model_rows = qp.rows["model"]
+        res = (qp.Acon @ zs - lba)[model_rows][:(N - 1) * form.nx]
+        np.testing.assert_allclose(res, 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("model_name", ["paper", "linearised"])
+def test_fast_osqp_defaults_agree_with_daqp(model_name, lin_model):
+    """OSQP's default (real-time) settings, on its default (sparse) form, from a cold start, still
+    give DAQP's first move to 1e-3 V on every case. (On the condensed form the paper model's
+    "vent" case does not converge in 4000 iterations with any setting tried; docs/mpc.md.)"""
+    pytest.importorskip("daqp")
+    model = paper_model() if model_name == "paper" else lin_model
+    form = MPCFormulation(model, MPCSettings(horizon=20), dt=0.01, u_min=0.0, u_max=10.0)
+    sparse = SparseForm(form)
+    for name, theta in agreement_cases(form):
+        g, lba, uba = form.vectors(theta)
+        ref = make_backend("daqp", {})
+        ref.setup(form, g, lba, uba)
+        u_ref = ref.solve(g, lba, uba).z[:4]
+        for qp in (sparse,):
+            gs, ls, us_ = qp.vectors(theta)
+            be = make_backend("osqp", {})
+            be.setup(qp, gs, ls, us_)
+            res = be.solve(gs, ls, us_)
+            assert res.status == "ok", (name, res.native_status)
+            assert np.max(np.abs(res.z[:4] - u_ref)) < 1e-3, (name, res.z[:4], u_ref)

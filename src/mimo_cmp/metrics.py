@@ -201,3 +201,136 @@ def summary(res, **kw) -> dict:
         "iae_kpa_s": iae(res, **kw),
         "effort_v": control_effort(res, **{k: v for k, v in kw.items() if k in ("t0", "t1")}),
     }
+
+
+# --- constraint and disturbance metrics (controller comparison, docs/scenarios.md) -------------------------------
+
+#: Limit on the pressure difference across a shared wall, psi (as the MPC's ``dp_max``).
+DEFAULT_DP_MAX_PSI = 0.5
+#: Upper pressure limit, psi (the diaphragm sensor's 0-5 psi range; the MPC's ``p_max``).
+DEFAULT_P_MAX_PSI = 5.0
+
+
+def _span(res, t0, t1):
+    """Index range of ``[t0, t1)`` with ``t0`` defaulting to the start (not the last step)."""
+    return segment(res, float(res.t[0]) if t0 is None else t0, t1)
+
+
+def wall_allowance(res, *, dp_max_psi=DEFAULT_DP_MAX_PSI, band_psi=DEFAULT_BAND_PSI):
+    """Per-wall differential-pressure allowance of a run, kPa: ``max(dp_max, asked + 2 band)``.
+
+    A schedule may itself ask for a larger difference across a wall than the limit (the
+    paper's single-chamber steps hold the neighbour at 3.5 psi against a vented chamber);
+    such a wall is then judged against the largest difference ``asked`` that the set points
+    (or the initial pressures) ask for, plus both zones' accuracy band (``2 band``: two zones
+    each within their band may differ by that much more), so that only transient excess
+    beyond the schedule counts.
+
+    Parameters
+    ----------
+    res : SimResult
+    dp_max_psi : float, psi
+        The wall limit (default 0.5 psi).
+    band_psi : float, psi
+        Accuracy band of one zone (default 0.02 psi).
+
+    Returns
+    -------
+    (3,) or (B, 3) ndarray, kPa
+        Walls (1,2), (2,3), (3,4).
+    """
+    if not dp_max_psi > 0:
+        raise ValueError("dp_max_psi must be > 0")
+    r_dp = np.max(np.abs(np.diff(res.r, axis=-1)), axis=0)
+    p0_dp = np.abs(np.diff(res.p[0], axis=-1))
+    asked = np.maximum(r_dp, p0_dp)
+    return np.where(asked > psi_to_kpa(dp_max_psi), asked + 2.0 * psi_to_kpa(band_psi), psi_to_kpa(dp_max_psi))
+
+
+def wall_dp_violation(res, *, dp_max_psi=DEFAULT_DP_MAX_PSI, setpoint_aware=True, t0=None, t1=None, signal="true"):
+    """Excess of the wall differential pressures ``|p_i - p_(i+1)|`` over the wall limit.
+
+    Parameters
+    ----------
+    res : SimResult
+    dp_max_psi : float, psi
+        Wall limit (default 0.5 psi).
+    setpoint_aware : bool
+        Judge each wall against :func:`wall_allowance` (default) instead of the bare limit.
+    t0, t1 : float, s, optional
+        Segment (default: the whole run).
+    signal : {"true", "measured"}
+        Default the true pressures (what the walls feel).
+
+    Returns
+    -------
+    dict
+        ``peak_excess_kpa`` (3,) or (B, 3): largest ``|dp| - allowance``, floored at 0;
+        ``time_above_s`` (3,) or (B, 3): samples with ``|dp| > allowance`` times ``dt``.
+    """
+    i0, i1 = _span(res, t0, t1)
+    dp = np.abs(np.diff(_signal(res, signal)[i0:i1], axis=-1))
+    lim = wall_allowance(res, dp_max_psi=dp_max_psi) if setpoint_aware else np.full(dp.shape[1:],
+                                                                                     psi_to_kpa(dp_max_psi))
+    excess = dp - lim
+    return {"peak_excess_kpa": np.maximum(np.max(excess, axis=0), 0.0),
+            "time_above_s": np.sum(excess > 0, axis=0) * res.dt}
+
+
+def pressure_limit_violation(res, *, p_max_psi=DEFAULT_P_MAX_PSI, t0=None, t1=None, signal="true"):
+    """Excess of the chamber pressures over ``p_max`` (default 5 psi).
+
+    Returns
+    -------
+    dict
+        ``peak_excess_kpa`` (4,) or (B, 4): largest ``p - p_max``, floored at 0;
+        ``time_above_s`` (4,) or (B, 4): samples above ``p_max`` times ``dt``.
+    """
+    if not p_max_psi > 0:
+        raise ValueError("p_max_psi must be > 0")
+    i0, i1 = _span(res, t0, t1)
+    excess = _signal(res, signal)[i0:i1] - psi_to_kpa(p_max_psi)
+    return {"peak_excess_kpa": np.maximum(np.max(excess, axis=0), 0.0),
+            "time_above_s": np.sum(excess > 0, axis=0) * res.dt}
+
+
+def event_response(res, nominal, *, t_event, band_psi=DEFAULT_BAND_PSI, signal="true"):
+    """Effect of a disturbance or fault: the run against its event-free twin, from ``t_event`` on.
+
+    The twin (``nominal``) is the same controller on the same schedule with the same noise
+    seed but without the events, so ``dev = y - y_nominal`` is the effect of the event alone
+    (set-point moves during the event cancel out).
+
+    Parameters
+    ----------
+    res, nominal : SimResult
+        Same time grid and batch shape.
+    t_event : float, s
+        Start of the event.
+    band_psi : float, psi
+        Recovery band (default 0.02 psi, the accuracy specification).
+    signal : {"true", "measured"}
+        Default the true pressures (a faulty sensor's reading says nothing).
+
+    Returns
+    -------
+    dict
+        ``peak_dev_kpa`` (4,) or (B, 4): ``max |dev|`` after ``t_event``;
+        ``recovery_time_s`` (4,) or (B, 4): time from ``t_event`` until ``|dev| <= band`` for
+        good (0 if it never leaves the band, ``inf`` if it is outside at the end);
+        ``iae_dev_kpa_s`` (4,) or (B, 4): ``int |dev| dt`` after ``t_event``.
+    """
+    if res.y.shape != nominal.y.shape or not np.array_equal(res.t, nominal.t):
+        raise ValueError("the run and its nominal twin must share time grid and batch shape")
+    if not band_psi > 0:
+        raise ValueError("band_psi must be > 0")
+    i0, i1 = segment(res, t_event, None)
+    dev = np.abs(_signal(res, signal)[i0:i1] - _signal(nominal, signal)[i0:i1])
+    outside = dev > psi_to_kpa(band_psi)
+    n = dev.shape[0]
+    rev = outside[::-1]
+    last_out = np.where(rev.any(axis=0), n - 1 - np.argmax(rev, axis=0), -1)
+    t_seg = res.t[i0:i1] - res.t[i0]
+    rec = np.where(last_out < 0, 0.0,
+                   np.where(last_out + 1 < n, t_seg[np.minimum(last_out + 1, n - 1)], np.inf))
+    return {"peak_dev_kpa": np.max(dev, axis=0), "recovery_time_s": rec, "iae_dev_kpa_s": np.sum(dev, axis=0) * res.dt}

@@ -36,7 +36,7 @@ from mimo_cmp.sim.scenario import Scenario
 from mimo_cmp.units import kpa_to_psi
 
 __all__ = ["DEFAULT_RANGES", "SPEC_RESPONSE_TIME_S", "SPEC_SSE_PSI", "perturbed_heads", "run_sweep",
-           "monte_carlo"]
+           "plant_noise_seeds", "closed_loop_rows", "monte_carlo"]
 
 #: Uncertain fields of :class:`HeadParams` -> (low factor, high factor) of a uniform multiplicative
 #: perturbation, drawn independently per element (per zone or per wall). Time constants move through
@@ -173,20 +173,61 @@ def _stepped(scenario: Scenario):
     return np.abs(r[-1] - start) > 0
 
 
-def _mc_chunk(task):
-    """Worker: one batched simulation of a chunk of plants -> list of per-plant metric dicts."""
-    from mimo_cmp.controllers.registry import make
+def plant_noise_seeds(n: int, seed: int) -> list[int]:
+    """Noise seed of each of ``n`` Monte Carlo plants: ``default_rng([seed, 1])``, a stream apart from the heads'.
+
+    Parameters
+    ----------
+    n : int
+        Number of plants.
+    seed : int
+        Base seed (the one of :func:`perturbed_heads`).
+
+    Returns
+    -------
+    list of int
+        ``n`` seeds in ``[0, 2**31 - 1)``; seed ``i`` does not depend on ``n`` beyond ``i``.
+    """
+    return np.random.default_rng([int(seed), 1]).integers(0, 2**31 - 1, size=int(n)).tolist()
+
+
+def closed_loop_rows(controller, scenario: Scenario, heads, seeds, *, first_index=0, signal="measured") -> list:
+    """One batched closed-loop run of ``controller`` on ``heads``: one metric dict per plant.
+
+    Parameters
+    ----------
+    controller : Controller
+        A designed controller (reset by the simulator; ``len(heads)`` runs in one batch).
+    scenario : Scenario
+    heads : sequence of HeadParams
+        The true heads (default actuator and sensor).
+    seeds : sequence of int
+        Noise seed of each run.
+    first_index : int
+        Plant index of ``heads[0]`` (the ``plant`` entries count on from it).
+    signal : {"measured", "true"}
+        Pressures the metrics use.
+
+    Returns
+    -------
+    list of dict
+        Per plant: ``plant``, ``noise_seed``, ``response_time_s`` (max over the stepped zones, s;
+        ``inf`` if a zone never settles), ``sse_psi`` (max over zones, psi), ``overshoot_pct``
+        (max over the stepped zones, %), ``coupling_peak_psi`` (largest ``|y - r|`` of the zones
+        not stepped, psi; ``nan`` if every zone is stepped), ``max_wall_dp_psi`` (largest
+        ``|p_i - p_(i+1)|`` of the true pressures over the run and the three walls, psi), ``meets_spec``.
+    """
     from mimo_cmp.sim.simulator import simulate
 
-    name, scenario, heads, seeds, first_index, signal = task
     nominal = Plant.default()
-    ctrl = make(name, nominal, scenario.dt)
     plants = [nominal.replace(head=h) for h in heads]
-    res = simulate(plants, ctrl, scenario, seeds=list(seeds))
+    res = simulate(plants, controller, scenario, seeds=list(seeds))
     rt = metrics.response_time(res, signal=signal)  # (B, 4)
     sse = kpa_to_psi(metrics.steady_state_error(res, signal=signal))
     ov = metrics.overshoot(res, signal=signal)
+    dp = kpa_to_psi(np.max(np.abs(np.diff(res.p, axis=-1)), axis=(0, 2)))  # (B,)
     stepped = _stepped(scenario)
+    cp = kpa_to_psi(metrics.coupling_peak(res, signal=signal)) if not stepped.all() else None
     rows = []
     for b in range(len(heads)):
         t_resp = float(np.max(rt[b, stepped])) if stepped.any() else 0.0
@@ -195,9 +236,20 @@ def _mc_chunk(task):
         rows.append({
             "plant": first_index + b, "noise_seed": int(seeds[b]), "response_time_s": t_resp,
             "sse_psi": e, "overshoot_pct": o,
+            "coupling_peak_psi": float(np.max(cp[b, ~stepped])) if cp is not None else float("nan"),
+            "max_wall_dp_psi": float(dp[b]),
             "meets_spec": bool(t_resp < SPEC_RESPONSE_TIME_S and e < SPEC_SSE_PSI),
         })
     return rows
+
+
+def _mc_chunk(task):
+    """Worker: one batched simulation of a chunk of plants -> list of per-plant metric dicts."""
+    from mimo_cmp.controllers.registry import make
+
+    name, scenario, heads, seeds, first_index, signal = task
+    ctrl = make(name, Plant.default(), scenario.dt)
+    return closed_loop_rows(ctrl, scenario, heads, seeds, first_index=first_index, signal=signal)
 
 
 def monte_carlo(controller_factory_name: str, scenario: Scenario, n_plants: int, *, seed: int,
@@ -244,10 +296,9 @@ def monte_carlo(controller_factory_name: str, scenario: Scenario, n_plants: int,
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
     nominal = Plant.default().head if head is None else head
     heads = perturbed_heads(nominal, n_plants, seed=seed, ranges=ranges)
-    noise_seeds = np.random.default_rng([int(seed), 1]).integers(0, 2**31 - 1, size=n_plants)
+    noise_seeds = plant_noise_seeds(n_plants, seed)
     tasks = [
-        (controller_factory_name, scenario, heads[i:i + batch_size], noise_seeds[i:i + batch_size].tolist(), i,
-         signal)
+        (controller_factory_name, scenario, heads[i:i + batch_size], noise_seeds[i:i + batch_size], i, signal)
         for i in range(0, n_plants, batch_size)
     ]
     chunks = run_sweep(_mc_chunk, tasks, backend=backend, n_jobs=n_jobs, client=client)

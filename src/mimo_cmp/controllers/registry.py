@@ -25,11 +25,38 @@ Names: ``pi_paper_t2``, ``pi_paper_t3`` (the paper's gains, presets),
 ``static_decoupler``, ``static_decoupler_wc``, ``dynamic_ideal``,
 ``dynamic_simplified``, ``dynamic_inverted``, ``dynamic_ideal_mid`` (the
 ideal decoupler designed at :data:`MID_P_OP_PSI`, the midpoint of the
-profile step, instead of the uniform 1.5 psi), ``svd``, ``lqi``. Every
+profile step, instead of the uniform 1.5 psi), ``svd``, ``lqi``, and the
+model predictive controllers ``mpc_osqp``, ``mpc_daqp``, ``mpc_cvxpy``,
+``mpc_casadi`` and ``nmpc`` (below). Every
 dynamic decoupler is realisable on the head's linearisations (their zeros
 are all inside the unit circle), so all are registered;
 :func:`~mimo_cmp.controllers.decoupling.dynamic_precompensator` raises
 ``ValueError`` with the reason for a model where one is not.
+
+Model predictive controllers
+----------------------------
+The linear MPCs (:class:`~mimo_cmp.controllers.mpc.MPC`) are one formulation
+with four QP solvers: ``mpc_osqp`` (OSQP, sparse QP), ``mpc_daqp`` (DAQP,
+condensed), ``mpc_cvxpy`` (cvxpy with Clarabel: an interior-point solver that
+meets its tolerance on this QP, where cvxpy + OSQP needs hundreds of ADMM
+iterations, ``docs/mpc.md``) and ``mpc_casadi`` (``casadi.conic`` with
+qpOASES). They are designed on :func:`design_model` (the design head's
+linearisation at 1.5 psi, 15 states, or the given LinearModel) with the
+settings :data:`MPC_SETTINGS`: horizon N = 10 samples (100 ms, longer than the
+valve lag of 73 ms and the fast chamber modes; the DARE terminal cost covers
+the tail; N = 20 costs 2-3x the solve time for little gain), tracking weight
+``q_y = 1 /kPa^2``, ``r_u = 1 /V^2`` on the distance to the steady-state
+command, ``r_du = 0.5 /V^2`` on moves, rate limit 1 V per sample, soft limits
+``p_max = 5 psi`` (:data:`~mimo_cmp.controllers.mpc.DEFAULT_P_MAX_KPA`) and
+``dp_max = 0.5 psi`` across each shared wall
+(:data:`~mimo_cmp.controllers.mpc.DEFAULT_DP_MAX_KPA`). A set pressure above
+``p_max`` or a profile with more than 0.5 psi between neighbours is not
+tracked: the MPCs go to the closest admissible pressures (by design).
+
+``nmpc`` (:class:`~mimo_cmp.controllers.mpc.nmpc.NMPC`) predicts with the
+design head's nonlinear equations (smooth flow limit), with the same weights
+and limits, N = 10 and IPOPT (warm-started). It needs a head: given a
+LinearModel it raises ``TypeError``, as ``pi_tuned`` does.
 """
 
 from __future__ import annotations
@@ -46,8 +73,8 @@ from mimo_cmp.plants.linear import LinearModel, linearize
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.units import psi_to_kpa
 
-__all__ = ["REGISTRY", "DESIGN_P_OP_PSI", "MID_P_OP_PSI", "OMEGA_C", "design_head", "design_model", "make",
-           "sequential_gains"]
+__all__ = ["REGISTRY", "DESIGN_P_OP_PSI", "MID_P_OP_PSI", "OMEGA_C", "MPC_SETTINGS", "MPC_BACKENDS", "design_head",
+           "design_model", "make", "sequential_gains"]
 
 #: Operating point of the design linearisation, psi.
 DESIGN_P_OP_PSI = (1.5, 1.5, 1.5, 1.5)
@@ -59,6 +86,12 @@ MID_P_OP_PSI = (1.75, 1.25, 1.75, 1.25)
 OMEGA_C = 5.0
 #: Parameter errors of the design head relative to the truth.
 DESIGN_HEAD_ERRORS = {"volume": 1.10, "wall_max": 1.20, "resistance": 0.90}
+
+#: Hyperparameters of every registered MPC and of the NMPC (weights in 1/kPa^2 and 1/V^2, ``du_max``
+#: in V per sample; ``p_max`` and ``dp_max`` are the MPC defaults, 5 psi and 0.5 psi).
+MPC_SETTINGS = {"horizon": 10, "q_y": 1.0, "r_u": 1.0, "r_du": 0.5, "du_max": 1.0}
+#: Registered linear MPC name -> QP backend of :class:`~mimo_cmp.controllers.mpc.MPC`.
+MPC_BACKENDS = {"mpc_osqp": "osqp", "mpc_daqp": "daqp", "mpc_cvxpy": "cvxpy:clarabel", "mpc_casadi": "casadi:qpoases"}
 
 _CACHE: dict = {}
 
@@ -159,6 +192,25 @@ def _lqi(plant_or_model, dt=0.01):
     return LQI(dt=dt).design(design_model(plant_or_model))
 
 
+def _mpc(backend):
+    def make_mpc(plant_or_model, dt=0.01):
+        from mimo_cmp.controllers.mpc import MPC
+
+        return MPC(backend=backend, dt=dt, **MPC_SETTINGS).design(design_model(plant_or_model))
+
+    make_mpc.__name__ = f"make_mpc_{backend.replace(':', '_')}"
+    return make_mpc
+
+
+def _nmpc(plant_or_model, dt=0.01):
+    from mimo_cmp.controllers.mpc.nmpc import NMPC
+
+    if not isinstance(plant_or_model, Plant):
+        raise TypeError("nmpc predicts with the nonlinear head: give a Plant (design head), "
+                        f"not a {type(plant_or_model).__name__}")
+    return NMPC(head=plant_or_model, dt=dt, **MPC_SETTINGS).design()
+
+
 #: name -> factory(plant_or_model, dt) -> designed Controller
 REGISTRY = {
     "pi_paper_t2": _pi_paper_t2,
@@ -172,6 +224,8 @@ REGISTRY = {
     "dynamic_ideal_mid": _dynamic("ideal", MID_P_OP_PSI, "_mid"),
     "svd": _svd,
     "lqi": _lqi,
+    **{name: _mpc(backend) for name, backend in MPC_BACKENDS.items()},
+    "nmpc": _nmpc,
 }
 
 

@@ -16,6 +16,8 @@ STUDIES = {
     "identification": "mimo_cmp.studies.identification",
     "controllers": "mimo_cmp.studies.controllers",
     "mpc_benchmark": "mimo_cmp.studies.mpc_benchmark",
+    "comparison": "mimo_cmp.studies.comparison",
+    "robustness": "mimo_cmp.studies.robustness",
 }
 
 

@@ -184,6 +184,13 @@ class MPC(Controller):
         self.kalman_gain = Pp @ Ca.T @ np.linalg.inv(Ca @ Pp @ Ca.T + V)
         self._Aa, self._Ca = Aa, Ca
         self._Ba = np.vstack([f.B, np.zeros((N_U, N_U))])
+        # per-step matrices: measurement update xa+ = (I - K Ca) xa + K (y - y_op)
+        self._IKC = np.eye(nx + N_U) - self.kalman_gain @ Ca
+        # held reference (no preview), admissible target: the QP vectors are affine in
+        # phi = [x0, d, u_prev, r_dev], 31 numbers, instead of theta (~200 numbers)
+        self._held = self.qp.reduced(f.held_reference_map())
+        self._Tu_r, self._Tu_d = f._T_r[nx:], f._T_d[nx:]
+        self._r_key, self._r_ok, self._us_r = None, False, None
         self._members = []
         return self
 
@@ -299,27 +306,57 @@ class MPC(Controller):
         )
         return U[0] if single else U
 
+    def _held_target_ok(self, r, d):
+        """Whether the held reference ``r`` (no preview) has an admissible target under ``d``.
+
+        The part that depends on ``r`` only (pressure and wall limits, ``us``
+        per unit ``r``) is cached by the bytes of ``r``; what depends on ``d``
+        is the command target ``us`` (4 numbers), checked against ``0..10 V``
+        exactly as :meth:`MPCFormulation.admissible` does.
+        """
+        f = self.form
+        key = r.tobytes()
+        if key != self._r_key:
+            self._r_key = key
+            self._r_dev = r - f.y_op
+            self._r_ok = bool(f.admissible(r[None, :], np.full((1, N_U), 0.5 * (self.u_min + self.u_max)))[0])
+            self._us_r = self._Tu_r @ self._r_dev + f.u_op
+        if not self._r_ok:
+            return False
+        us = self._us_r + self._Tu_d @ d
+        return bool(us.min() >= self.u_min - 1e-9 and us.max() <= self.u_max + 1e-9)
+
     def _step_member(self, m, y, r):
         f = self.form
         nx = f.nx
         # 1. measurement update
-        xa = m.xa + self.kalman_gain @ (y - f.y_op - self._Ca @ m.xa)
+        xa = self._IKC @ m.xa + self.kalman_gain @ (y - f.y_op)
         x0, d = xa[:nx], xa[nx:]
-        # 2. targets over the preview
-        refs = self._references(r)
-        ys, xs, us, clipped = f.targets(refs, d)
         u_prev_dev = m.u_prev - f.u_op
-        theta = f.theta(x0, d, u_prev_dev, ys[1:], us[:-1], xs[-1])
-        # 3. solve
-        res = self._solve(m, theta, x0, d, us)
+        be = m.backend
+        if self._preview is None and getattr(be, "_ready", False) and self._held_target_ok(r, d):
+            # 2.-3. held, admissible reference: the vectors straight from phi
+            clipped = False
+            g, lba, uba = self._held.vectors(np.concatenate([x0, d, u_prev_dev, self._r_dev]))
+            res = be.solve(g, lba, uba)
+        else:
+            # 2. targets over the preview
+            refs = self._references(r)
+            ys, xs, us, clipped = f.targets(refs, d)
+            theta = f.theta(x0, d, u_prev_dev, ys[1:], us[:-1], xs[-1])
+            # 3. solve
+            res = self._solve(m, theta, x0, d, us)
         status = res.status
         z = res.z
-        if status in USABLE and z is not None and not self._valid(z, m.u_prev):
-            status, z = "invalid_solution", None
+        plan = None
         if status in USABLE and z is not None:
-            plan = z[:f.nU].reshape(f.N, N_U) + f.u_op
+            plan = self._valid_plan(z, m.u_prev)
+            if plan is None:
+                status, z = "invalid_solution", None
+        if plan is not None:
             du = self.settings.du_max
-            u = np.clip(np.clip(plan[0], m.u_prev - du, m.u_prev + du), self.u_min, self.u_max)
+            u = np.minimum(np.maximum(plan[0], m.u_prev - du), m.u_prev + du)
+            u = np.minimum(np.maximum(u, self.u_min), self.u_max)
             m.plan, m.plan_age = plan, 0
             slack = float(np.max(z[-N_SLACK:]))
             fallback = False
@@ -362,15 +399,26 @@ class MPC(Controller):
         parts.append(np.zeros(N_SLACK))
         return np.concatenate(parts)
 
-    def _valid(self, z, u_prev):
+    def _valid_plan(self, z, u_prev):
+        """The plan ``(N, 4)`` V of a solution ``z``, or ``None`` if it is not finite or breaks a hard limit.
+
+        Limits checked to :data:`_CHECK_TOL`: ``u_min <= u <= u_max`` and
+        ``|u_j - u_{j-1}| <= du_max`` (``u_{-1} = u_prev``).
+        """
         f = self.form
-        if not np.all(np.isfinite(z)):
-            return False
+        if not np.isfinite(z).all():
+            return None
         U = z[:f.nU].reshape(f.N, N_U) + f.u_op
-        if np.any(U < self.u_min - _CHECK_TOL) or np.any(U > self.u_max + _CHECK_TOL):
-            return False
-        du = np.diff(np.vstack([u_prev, U]), axis=0)
-        return bool(np.all(np.abs(du) <= self.settings.du_max + _CHECK_TOL))
+        if U.min() < self.u_min - _CHECK_TOL or U.max() > self.u_max + _CHECK_TOL:
+            return None
+        lim = self.settings.du_max + _CHECK_TOL
+        if np.abs(U[0] - u_prev).max() > lim or (f.N > 1 and np.abs(U[1:] - U[:-1]).max() > lim):
+            return None
+        return U
+
+    def _valid(self, z, u_prev):
+        """Whether ``z`` passes :meth:`_valid_plan`."""
+        return self._valid_plan(z, u_prev) is not None
 
     def _fallback(self, m):
         """Shifted previous plan while it lasts, then the safe command; always rate-limited."""

@@ -339,11 +339,7 @@ class MPCFormulation:
         Lm[r2:m, sl["x0"]] = -Db @ free_x0
         Lm[r2:m, sl["d"]] = -Db @ free_d
         self.lba0, self.uba0, self.Lm, self.Um = lba0, uba0, Lm, Um
-        # only the rows with a finite bound need the matrix product
-        self._l_rows = np.flatnonzero(np.isfinite(lba0))
-        self._u_rows = np.flatnonzero(np.isfinite(uba0))
-        self._Lm_f = Lm[self._l_rows]
-        self._Um_f = Um[self._u_rows]
+        self._map = AffineVectors(self.g0, G, lba0, Lm, uba0, Um)
         self.lbx = np.concatenate([np.tile(self.u_lo, N), np.zeros(N_SLACK)])
         self.ubx = np.concatenate([np.tile(self.u_hi, N), np.full(N_SLACK, np.inf)])
 
@@ -364,13 +360,57 @@ class MPCFormulation:
         return np.concatenate([x0, d, u_prev, np.ravel(Ys), np.ravel(Us), xsN])
 
     def vectors(self, theta):
-        """``g``, ``lba``, ``uba`` for a parameter vector."""
-        g = self.g0 + self.G @ theta
-        lba = self.lba0.copy()
-        uba = self.uba0.copy()
-        lba[self._l_rows] += self._Lm_f @ theta
-        uba[self._u_rows] += self._Um_f @ theta
-        return g, lba, uba
+        """``g`` (n,), ``lba``, ``uba`` (m,) for a parameter vector ``theta`` (n_theta,)."""
+        return self._map.vectors(theta)
+
+    def reduced(self, M) -> AffineVectors:
+        """The QP vectors as affine functions of ``phi`` where ``theta = M phi``.
+
+        Parameters
+        ----------
+        M : (n_theta, p) ndarray
+
+        Returns
+        -------
+        AffineVectors
+            ``vectors(phi)`` gives the same ``g``, ``lba``, ``uba`` as
+            ``vectors(M @ phi)`` (to rounding), with ``p``-column matrices.
+        """
+        return self._map.reduced(M)
+
+    def held_reference_map(self) -> np.ndarray:
+        """``M`` with ``theta = M phi`` for a reference held over the horizon, admissible targets.
+
+        ``phi = [x0 (nx), d (4), u_prev (4), r_dev (4)]`` (deviations; ``r_dev
+        = r - y_op`` in kPa): then ``Ys_j = r_dev``, ``Us_j = us`` and ``xs_N =
+        xs`` with ``[xs; us]`` the unclipped target of :meth:`targets`. The
+        controller uses it (through :meth:`reduced`) when no preview is set and
+        the target is admissible: a step is then one small matrix-vector
+        product per QP vector instead of the targets and ``theta``.
+
+        Returns
+        -------
+        M : (n_theta, nx + 12) ndarray
+        """
+        return _held_reference_map(self)
+
+    def shift_indices(self):
+        """Index arrays that shift a solution by one sample (for warm starts).
+
+        Returns
+        -------
+        z_index : (n,) int ndarray
+            ``z[z_index]``: the plan of every per-stage block moved one stage
+            earlier, the last stage repeated; horizon-wide slacks unchanged.
+        row_index : (m,) int ndarray
+            The same for the rows of ``Acon`` (e.g. their multipliers).
+        """
+        N = self.N
+        z = np.concatenate([_stage_shift(0, N, N_U), np.arange(self.nU, self.n)])
+        rows = np.concatenate([_stage_shift(0, N, N_U), _stage_shift(self.nU, N, N_U),
+                               _stage_shift(self.nU + N * N_U, N, N_WALL),
+                               _stage_shift(self.nU + N * (N_U + N_WALL), N, N_WALL)])
+        return z, rows
 
     def qp(self, theta) -> QPData:
         """The full QP for one parameter vector (for tests and one-off solves)."""
@@ -539,10 +579,85 @@ class SparseForm:
         self.rows = {"model": slice(0, r0), "rate": slice(r0, r1), "p_max": slice(r1, r2), "dp_hi": slice(r2, r3),
                      "dp_lo": slice(r3, m)}
         self.lba0, self.uba0, self.Lm, self.Um = lba0, uba0, Lm, Um
-        self._l_rows = np.flatnonzero(np.isfinite(lba0))
-        self._u_rows = np.flatnonzero(np.isfinite(uba0))
-        self._Lm_f, self._Um_f = Lm[self._l_rows], Um[self._u_rows]
+        self._map = AffineVectors(self.g0, G, lba0, Lm, uba0, Um)
         self.lbx = np.concatenate([cf.lbx[:nU], np.full(nX, -np.inf), np.zeros(N_SLACK)])
         self.ubx = np.concatenate([cf.ubx[:nU], np.full(nX, np.inf), np.full(N_SLACK, np.inf)])
 
     vectors = MPCFormulation.vectors
+    reduced = MPCFormulation.reduced
+
+    def shift_indices(self):
+        """Index arrays that shift a solution by one sample (see :meth:`MPCFormulation.shift_indices`).
+
+        The predicted states move one stage earlier too (the last one is
+        repeated), and so do the multipliers of the model equations.
+        """
+        N, nx, nU = self.N, self.nx, self.nU
+        nX = N * nx
+        z = np.concatenate([_stage_shift(0, N, N_U), _stage_shift(nU, N, nx), np.arange(nU + nX, self.n)])
+        o = 0
+        rows = []
+        for w in (nx, N_U, N_U, N_WALL, N_WALL):  # model, rate, p_max, dp_hi, dp_lo
+            rows.append(_stage_shift(o, N, w))
+            o += N * w
+        return z, np.concatenate(rows)
+
+
+def _stage_shift(offset, N, w):
+    """Indices ``offset + [w..N w) + last block``: N blocks of width w moved one block earlier."""
+    idx = np.arange(offset, offset + N * w).reshape(N, w)
+    return np.vstack([idx[1:], idx[-1:]]).ravel()
+
+
+def _held_reference_map(cf) -> np.ndarray:
+    nx, N = cf.nx, cf.N
+    sl = cf.theta_slices
+    p = nx + 3 * N_U
+    ix0, idd, iup, ir = slice(0, nx), slice(nx, nx + N_U), slice(nx + N_U, nx + 2 * N_U), slice(nx + 2 * N_U, p)
+    M = np.zeros((cf.n_theta, p))
+    M[sl["x0"], ix0] = np.eye(nx)
+    M[sl["d"], idd] = np.eye(N_U)
+    M[sl["u_prev"], iup] = np.eye(N_U)
+    M[sl["Ys"], ir] = np.tile(np.eye(N_U), (N, 1))
+    Tu_r, Tu_d = cf._T_r[nx:], cf._T_d[nx:]
+    M[sl["Us"], ir] = np.tile(Tu_r, (N, 1))
+    M[sl["Us"], idd] = np.tile(Tu_d, (N, 1))
+    M[sl["xsN"], ir] = cf._T_r[:nx]
+    M[sl["xsN"], idd] = cf._T_d[:nx]
+    return M
+
+
+class AffineVectors:
+    """``g = g0 + G p``, ``lba = lba0 + L p``, ``uba = uba0 + U p`` (the per-step QP vectors).
+
+    Rows of ``L``, ``U`` whose bound is infinite are zero (an infinite bound
+    stays infinite), so each vector is one dense matrix-vector product.
+
+    Parameters
+    ----------
+    g0 : (n,) ndarray
+    G : (n, p) ndarray
+    lba0, uba0 : (m,) ndarray
+        Constant parts (``-inf`` / ``inf`` for rows without that bound).
+    L, U : (m, p) ndarray
+    """
+
+    def __init__(self, g0, G, lba0, L, uba0, U):
+        self.g0, self.lba0, self.uba0 = g0, lba0, uba0
+        self.G = np.ascontiguousarray(G)
+        self.L = np.where(np.isfinite(lba0)[:, None], L, 0.0)
+        self.U = np.where(np.isfinite(uba0)[:, None], U, 0.0)
+
+    def vectors(self, p):
+        """``g`` (n,), ``lba``, ``uba`` (m,) for the parameter ``p`` (p,)."""
+        g = self.G @ p
+        g += self.g0
+        lba = self.L @ p
+        lba += self.lba0
+        uba = self.U @ p
+        uba += self.uba0
+        return g, lba, uba
+
+    def reduced(self, M):
+        """The same map for ``p = M q``: matrices ``G M``, ``L M``, ``U M``."""
+        return AffineVectors(self.g0, self.G @ M, self.lba0, self.L @ M, self.uba0, self.U @ M)

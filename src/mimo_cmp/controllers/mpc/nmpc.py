@@ -1,24 +1,49 @@
-"""Nonlinear MPC on the head's own equations (CasADi, multiple shooting, IPOPT).
+r"""Nonlinear MPC on the head's own equations (CasADi, multiple shooting, IPOPT).
 
-The prediction model is :func:`mimo_cmp.plants.head.dynamics` evaluated by
-CasADi (:func:`~mimo_cmp.plants.head.casadi_dynamics`): the same source as
-the simulator's physics, integrated over each sample by the simulator's
-scheme (RK4, ``n_substeps`` per sample). Multiple shooting: the states at
-every sample are decision variables and continuity is an equality
-constraint. Costs and limits are those of the linear MPC
-(:class:`~mimo_cmp.controllers.mpc.formulation.MPCSettings`): tracking,
-command and rate penalties, hard command and rate limits, soft chamber
-pressure and wall differential-pressure limits with horizon-wide slacks and
-an exact (linear) penalty.
+Prediction model
+----------------
+:func:`mimo_cmp.plants.head.dynamics`, the same source as the simulator's
+physics, evaluated by CasADi and integrated over each sample by RK4
+(``n_substeps`` per sample), with **one deliberate change**: the flow limit
+``clip((p_valve - p) / R, -vent_max, fill_max)`` is replaced by the smooth
+clip :func:`smooth_clip` of width ``smooth_flow`` (cm^3/s). With the exact
+``fmin``/``fmax`` the NLP is non-smooth exactly where large steps operate
+(the flow rides its limit), and IPOPT hits its iteration limit on every step
+of a large move. The smooth clip differs from the exact one by at most
+``smooth_flow * ln 2`` everywhere (:func:`smooth_clip`), and by
+``smooth_flow * exp(-limit / smooth_flow)`` (about 1e-16 at the defaults) at
+zero flow, so equilibria are not biased. The simulator keeps the exact
+physics, so the smoothing is an honest (small) model error, as are the
+design head's parameter errors.
+
+Multiple shooting: the states at every sample are decision variables and
+continuity is an equality constraint. Costs and limits are those of the
+linear MPC (:class:`~mimo_cmp.controllers.mpc.formulation.MPCSettings`):
+tracking, command and rate penalties, hard command and rate limits, soft
+chamber pressure and wall differential-pressure limits with horizon-wide
+slacks and an exact (linear) penalty; no terminal cost.
+
+Admissible references: a set-pressure vector above ``p_max`` or with more than
+``dp_max`` across a wall is replaced by the closest one that is not (as the
+linear MPC's target calculation does; ``info.reference_clipped``); otherwise
+a limit the pressures already exceed would be a sunk cost of the horizon-wide
+slack and the NMPC would sit above it.
 
 Offset-free tracking: the model state is propagated with the commands
 applied (an open-loop observer of the design head) and a constant output
 disturbance ``d = y - p_model``, low-pass filtered, is added to the
-predicted pressures (the DMC scheme). Failures fall back as in the linear
-MPC (shifted previous plan, then hold).
+predicted pressures (the DMC scheme).
 
-This controller is slow (an NLP per step, tens of ms): it is a reference for
-what the nonlinear model adds, not a real-time candidate at 10 ms.
+Solver: IPOPT, warm-started from the previous solution shifted by one
+sample (primal only: IPOPT's dual warm start was not faster here), with a
+small iteration budget (``max_iter``) and a loose ``tol`` (the commands are
+applied through a 12-bit D/A, about 2.4 mV). A solve that is not converged
+(``max_iter``, infeasible, error, non-finite plan) falls back as in the
+linear MPC: the shifted previous plan while it lasts, then hold; the status
+(``"max_iter"`` etc.) and ``fallback`` are reported in :attr:`NMPC.info`.
+
+This controller costs a few ms to tens of ms per step (measured in
+``docs/mpc.md``): a reference for what the nonlinear model adds.
 """
 
 from __future__ import annotations
@@ -33,92 +58,195 @@ from mimo_cmp.controllers.mpc.formulation import MPCSettings
 from mimo_cmp.plants import head as _head
 from mimo_cmp.plants.params import HeadParams, Plant
 
+__all__ = ["NMPC", "SmoothFlowOps", "smooth_clip", "DEFAULT_SMOOTH_FLOW", "DEFAULT_IPOPT_OPTIONS"]
+
 N_U = 4
+N_SLACK = 10
+#: Default smoothing width of the flow limit in the prediction, cm^3/s (the limits are 18-46 cm^3/s).
+DEFAULT_SMOOTH_FLOW = 0.5
+#: IPOPT options of the NMPC (over CasADi's defaults); ``ipopt_options`` entries override them.
+DEFAULT_IPOPT_OPTIONS = {
+    "ipopt.tol": 1e-6,
+    "ipopt.max_iter": 100,
+    "ipopt.mu_strategy": "adaptive",
+    "ipopt.mu_init": 1e-4,
+    "ipopt.warm_start_init_point": "yes",
+    "ipopt.warm_start_bound_push": 1e-3,
+    "ipopt.warm_start_slack_bound_push": 1e-3,
+    "ipopt.warm_start_mult_bound_push": 1e-3,
+    "ipopt.print_level": 0,
+    "ipopt.sb": "yes",
+    "print_time": False,
+}
+
+
+def _softplus(z, width, m):
+    # width * log(1 + exp(z / width)), finite for any z; m is numpy or casadi
+    return m.fmax(z, 0) + width * m.log1p(m.exp(-m.fabs(z) / width))
+
+
+def smooth_clip(x, lo, hi, width, backend=np):
+    r"""Smooth approximation of ``clip(x, lo, hi)`` built from two softplus functions.
+
+    ``s(z) = width * log(1 + exp(z / width))`` is a smooth ``max(z, 0)`` with
+    ``0 <= s(z) - max(z, 0) <= width ln 2``. The clip is
+    ``hi - s(hi - (lo + s(x - lo)))``: a smooth max with ``lo``, then a smooth
+    min with ``hi``. Both errors are at most ``width ln 2`` and of opposite
+    sign, and ``min`` is 1-Lipschitz, so for ``lo < hi``
+    ``|smooth_clip(x) - clip(x, lo, hi)| <= width ln 2 < width`` for every ``x``.
+
+    Parameters
+    ----------
+    x, lo, hi : array_like or CasADi expressions
+        Value and limits (any common unit; here cm^3/s), ``lo < hi``.
+    width : float
+        Smoothing width, same unit as ``x``, > 0.
+    backend : module
+        ``numpy`` (default) or ``casadi``: anything with ``fmax``, ``fabs``,
+        ``exp`` and ``log1p``.
+
+    Returns
+    -------
+    Same kind and shape as ``x``.
+    """
+    y = lo + _softplus(x - lo, width, backend)
+    return hi - _softplus(hi - y, width, backend)
+
+
+class SmoothFlowOps:
+    """CasADi shim for :func:`~mimo_cmp.plants.head.dynamics` with a smooth flow clip.
+
+    Every operation is that of :func:`~mimo_cmp.plants.head.casadi_ops`
+    except ``clip``, which is :func:`smooth_clip` of width ``width`` (cm^3/s).
+    ``clip`` is used by ``dynamics`` for the flow limit only.
+
+    Parameters
+    ----------
+    width : float, cm^3/s
+        Smoothing width, > 0.
+    """
+
+    def __init__(self, width):
+        width = float(width)
+        if not np.isfinite(width) or width <= 0:
+            raise ValueError(f"smoothing width must be a finite number > 0 cm^3/s, got {width}")
+        self._base = _head.casadi_ops()
+        self.width = width
+
+    def __getattr__(self, name):
+        return getattr(self._base, name)
+
+    def clip(self, x, lo, hi):
+        return smooth_clip(x, lo, hi, self.width, self._base.ca)
 
 
 class NMPC(Controller):
-    """Nonlinear MPC with the head equations (CasADi + IPOPT).
+    """Nonlinear MPC with the head equations (CasADi + IPOPT), smooth flow limit in the prediction.
 
     Parameters
     ----------
     head : HeadParams or Plant, optional
         The design head (default: ``Plant.default().head``).
     horizon, q_y, r_u, r_du, du_max, p_max, dp_max, slack_weight, slack_quad :
-        As for :class:`~mimo_cmp.controllers.mpc.MPC`.
+        As for :class:`~mimo_cmp.controllers.mpc.MPC` (``p_max``, ``dp_max`` in
+        kPa, ``du_max`` in V per sample); ``horizon`` in samples.
     disturbance_filter : float in (0, 1]
         Weight of the newest sample in the output-disturbance filter.
     n_substeps : int
         RK4 steps per sample in the prediction.
+    smooth_flow : float, cm^3/s
+        Smoothing width of the flow limit in the prediction (see
+        :func:`smooth_clip`); ``None`` keeps the exact, non-smooth clip.
     ipopt_options : dict, optional
-        Options over the defaults (``tol 1e-6``, ``max_iter 100``; primal warm start from the
-        previous solution, IPOPT's own barrier start: its warm-start mode stalled here).
+        Options over :data:`DEFAULT_IPOPT_OPTIONS` (CasADi ``nlpsol`` keys,
+        e.g. ``{"ipopt.max_iter": 20}``).
+    dt : float, s
+    u_min, u_max : float, V
     """
 
     name = "nmpc_casadi"
 
-    def __init__(self, *, head=None, horizon=10, disturbance_filter=0.2, n_substeps=2, ipopt_options=None,
-                 dt=0.01, u_min=0.0, u_max=10.0, **settings):
+    def __init__(self, *, head=None, horizon=10, disturbance_filter=0.2, n_substeps=1,
+                 smooth_flow=DEFAULT_SMOOTH_FLOW, ipopt_options=None, dt=0.01, u_min=0.0, u_max=10.0, **settings):
         super().__init__(dt=dt, u_min=u_min, u_max=u_max)
+        unknown = set(settings) - set(MPCSettings.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown NMPC hyperparameter(s) {sorted(unknown)}; "
+                             f"known: {sorted(MPCSettings.__dataclass_fields__)}")
         self.settings = MPCSettings(horizon=horizon, **settings)
         if head is None:
             head = Plant.default().head
         self.head = head.head if isinstance(head, Plant) else head
         if not isinstance(self.head, HeadParams):
-            raise TypeError("head must be a HeadParams or a Plant")
+            raise TypeError(f"head must be a HeadParams or a Plant, got {type(head).__name__}")
         if not 0 < disturbance_filter <= 1:
             raise ValueError(f"disturbance_filter must be in (0, 1], got {disturbance_filter}")
-        if not isinstance(n_substeps, int) or n_substeps < 1:
+        if not isinstance(n_substeps, (int, np.integer)) or isinstance(n_substeps, bool) or n_substeps < 1:
             raise ValueError(f"n_substeps must be a positive integer, got {n_substeps!r}")
+        if smooth_flow is not None:
+            smooth_flow = float(smooth_flow)
+            if not np.isfinite(smooth_flow) or smooth_flow <= 0:
+                raise ValueError(f"smooth_flow must be a finite number > 0 cm^3/s or None, got {smooth_flow}")
         self.disturbance_filter = float(disturbance_filter)
-        self.n_substeps = n_substeps
-        self.ipopt_options = {"ipopt.tol": 1e-6, "ipopt.max_iter": 100, "ipopt.print_level": 0, "print_time": False,
-                              "ipopt.warm_start_init_point": "no",
-                              **(ipopt_options or {})}
+        self.n_substeps = int(n_substeps)
+        self.smooth_flow = smooth_flow
+        self.ipopt_options = {**DEFAULT_IPOPT_OPTIONS, **(ipopt_options or {})}
         self._solver = None
         self._members = []
 
     def hyperparameters(self):
         return {**super().hyperparameters(), **self.settings.to_dict(), "disturbance_filter": self.disturbance_filter,
-                "n_substeps": self.n_substeps, "solver": "ipopt", "ipopt_options": dict(self.ipopt_options),
-                "prediction": "head.dynamics via CasADi, RK4, multiple shooting"}
+                "n_substeps": self.n_substeps, "smooth_flow": self.smooth_flow, "solver": "ipopt",
+                "ipopt_options": dict(self.ipopt_options),
+                "prediction": "head.dynamics via CasADi (smooth flow clip), RK4, multiple shooting",
+                "warm_start": "previous solution shifted by one sample (primal)"}
+
+    def prediction_step(self):
+        """The prediction model over one sample, a CasADi ``Function`` ``F(x, u) -> x_next`` (15, 4 -> 15)."""
+        if self._solver is None:
+            self.design()
+        return self._F
 
     def design(self, model=None):
-        """Build the NLP (``model`` is ignored: the prediction model is the head)."""
+        """Build the NLP. ``model`` must be ``None``: the prediction model is the head."""
         import casadi as ca
 
+        if model is not None:
+            raise TypeError("the NMPC predicts with its head (give it as head=...), not with a design model")
         s = self.settings
         N, nx = s.horizon, _head.NX
-        f = _head.casadi_dynamics(self.head)
+        prm = _head.casadi_params(self.head)
+        ops = _head.casadi_ops() if self.smooth_flow is None else SmoothFlowOps(self.smooth_flow)
         xk = ca.SX.sym("x", nx)
         uk = ca.SX.sym("u", N_U)
         h = self.dt / self.n_substeps
         x = xk
-        for _ in range(self.n_substeps):
-            k1 = f(x, uk)
-            k2 = f(x + h / 2 * k1, uk)
-            k3 = f(x + h / 2 * k2, uk)
-            k4 = f(x + h * k3, uk)
-            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        for _ in range(self.n_substeps):  # the simulator's RK4
+            k1 = _head.dynamics(x, uk, prm, ops)
+            k2 = _head.dynamics(x + 0.5 * h * k1, uk, prm, ops)
+            k3 = _head.dynamics(x + 0.5 * h * k2, uk, prm, ops)
+            k4 = _head.dynamics(x + h * k3, uk, prm, ops)
+            x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
         self._F = ca.Function("F", [xk, uk], [x])
 
         X = ca.SX.sym("X", nx, N + 1)
         U = ca.SX.sym("U", N_U, N)
-        S = ca.SX.sym("S", 10)
+        S = ca.SX.sym("S", N_SLACK)
         x0 = ca.SX.sym("x0", nx)
         d = ca.SX.sym("d", N_U)
         uprev = ca.SX.sym("uprev", N_U)
         R = ca.SX.sym("R", N_U, N)  # set pressures at samples 1..N
-        Fm = self._F.map(N)
-        Xn = Fm(X[:, :N], U)
+        Xn = self._F.map(N)(X[:, :N], U)
         g = [ca.vec(X[:, 0] - x0), ca.vec(X[:, 1:] - Xn)]
         Q, Ru, Rdu = (ca.DM(np.diag(v)) for v in (s.q_y, s.r_u, s.r_du))
+        K = ca.DM(np.asarray(self.head.valve_gain, dtype=float))
         J = 0
         du_rows, p_rows, dp_rows = [], [], []
         for j in range(N):
             p = X[0:4, j + 1] + d
             e = p - R[:, j]
             J += ca.mtimes([e.T, Q, e])
-            us = R[:, j] / ca.DM(self.head.valve_gain) - d / ca.DM(self.head.valve_gain)
+            us = (R[:, j] - d) / K  # steady command of the model for the set pressure
             J += ca.mtimes([(U[:, j] - us).T, Ru, U[:, j] - us])
             dU = U[:, j] - (uprev if j == 0 else U[:, j - 1])
             J += ca.mtimes([dU.T, Rdu, dU])
@@ -146,10 +274,12 @@ class NMPC(Controller):
         self._lbz[o:o + N_U * N] = self.u_min
         self._ubz[o:o + N_U * N] = self.u_max
         self._lbz[o + N_U * N:] = 0.0
+        self._dual_warm = self.ipopt_options.get("ipopt.warm_start_init_point", "no") == "yes"
         self._members = []
         return self
 
     def reset(self, *, y0=None, u0=None):
+        """Back to the initial state; bumpless at pressures ``y0`` (kPa) held by ``u0`` (V)."""
         if self._solver is None:
             self.design()
         self._y0 = None if y0 is None else np.array(y0, dtype=float)
@@ -160,8 +290,7 @@ class NMPC(Controller):
     def _init_member(self, b, y):
         u0 = self._u0 if self._u0 is not None else np.full(N_U, self.u_min)
         u0 = u0[b] if u0.ndim == 2 else u0
-        p0 = np.asarray(u0) * self.head.valve_gain
-        x, _ = _head.steady_state(p0, self.head)
+        x, _ = _head.steady_state(np.asarray(u0) * self.head.valve_gain, self.head)
         y0 = self._y0 if self._y0 is not None else y
         y0 = y0[b] if y0.ndim == 2 else y0
         return {"x": x, "d": y0 - x[:4], "u_prev": u0.copy(), "plan": None, "age": 0, "w": None}
@@ -175,10 +304,13 @@ class NMPC(Controller):
         Y, Rr = (y[None], r[None]) if single else (y, r)
         if not self._members:
             self._members = [self._init_member(b, Y) for b in range(Y.shape[0])]
+        elif len(self._members) != Y.shape[0]:
+            raise ValueError(f"batch size changed from {len(self._members)} to {Y.shape[0]} without reset()")
         out = np.empty_like(Y)
         statuses, fb, t_tot, iters = [], np.zeros(len(Y), bool), 0.0, 0
+        slack = np.zeros(len(Y))
         for b, m in enumerate(self._members):
-            out[b], st, fb[b], it, ts = self._step_member(m, Y[b], Rr[b])
+            out[b], st, fb[b], it, ts, slack[b] = self._step_member(m, Y[b], Rr[b])
             statuses.append(st)
             t_tot += ts
             iters = max(iters, it)
@@ -186,21 +318,83 @@ class NMPC(Controller):
         sat = (out <= self.u_min + 1e-9) | (out >= self.u_max - 1e-9)
         self._info = MPCStepInfo(saturated=sat[0] if single else sat, status=bad[0] if bad else "ok",
                                  fallback=bool(fb.any()), iterations=iters, solve_time=t_tot,
-                                 statuses=tuple(statuses), fallbacks=fb)
+                                 statuses=tuple(statuses), fallbacks=fb, slack=slack,
+                                 reference_clipped=np.array([m.get("clipped", False) for m in self._members]))
         return out[0] if single else out
+
+    def _admissible_reference(self, r):
+        """The set pressures (4,) kPa the NLP tracks: ``r`` itself if it respects ``p_max`` and ``dp_max``,
+        else the closest pressures that do (Euclidean; a 4-variable QP, cached per ``r``).
+
+        Without this the slack of a limit that the current state already exceeds is a sunk
+        cost (the slacks are horizon-wide), and a reference beyond the limit would hold the
+        pressures there. Returns ``(r_adm, clipped)``.
+        """
+        s = self.settings
+        dp = np.abs(np.diff(r))
+        if np.all(r <= s.p_max + 1e-9) and np.all(dp <= s.dp_max + 1e-9):
+            return r, False
+        key = r.tobytes()
+        cache = self.__dict__.setdefault("_r_cache", {})
+        if key not in cache:
+            import osqp
+            import scipy.sparse as sp
+
+            D = np.array([[1.0, -1, 0, 0], [0, 1, -1, 0], [0, 0, 1, -1]])
+            qp = osqp.OSQP()
+            qp.setup(P=sp.csc_matrix(2.0 * np.eye(N_U)), q=-2.0 * r, A=sp.csc_matrix(np.vstack([np.eye(N_U), D])),
+                     l=np.concatenate([np.zeros(N_U), np.full(3, -s.dp_max)]),
+                     u=np.concatenate([np.full(N_U, s.p_max), np.full(3, s.dp_max)]),
+                     eps_abs=1e-9, eps_rel=1e-9, polishing=True, verbose=False, max_iter=20000)
+            x = qp.solve(raise_error=False).x
+            if x is None or not np.all(np.isfinite(x)):  # cannot happen: r = 0 is admissible
+                x = np.zeros(N_U)
+            cache[key] = np.asarray(x, dtype=float)
+        return cache[key], True
+
+    @staticmethod
+    def _shift(v, n_blocks, size):
+        """Blocks ``v = [b_0 .. b_{n-1}]`` of ``size`` -> ``[b_1 .. b_{n-1}, b_{n-1}]``."""
+        b = v.reshape(n_blocks, size)
+        return np.vstack([b[1:], b[-1:]]).ravel()
+
+    def _guess(self, m):
+        """Starting point: the last solution shifted by one sample, or a hold at the model state.
+
+        Returns ``(x0, lam_x0, lam_g0)``; the multipliers are ``None`` without a previous solution.
+        """
+        nx, N = self._nlp_dims
+        if m["w"] is None:
+            return np.concatenate([np.tile(m["x"], N + 1), np.tile(m["u_prev"], N), np.zeros(N_SLACK)]), None, None
+        w, lx, lg = m["w"], m["lam_x"], m["lam_g"]
+        nX, nU = nx * (N + 1), N_U * N
+        X = self._shift(w[:nX], N + 1, nx)
+        X[:nx] = m["x"]
+        U = self._shift(w[nX:nX + nU], N, N_U)
+        X[-nx:] = np.asarray(self._F(X[-2 * nx:-nx], U[-N_U:])).ravel()  # the new last sample, by the model
+        w0 = np.concatenate([X, U, w[nX + nU:]])
+        lx0 = np.concatenate([self._shift(lx[:nX], N + 1, nx), self._shift(lx[nX:nX + nU], N, N_U), lx[nX + nU:]])
+        parts, o = [lg[:nx]], nx
+        for size in (nx, N_U, N_U, 6):  # dynamics, rate, pressure, wall rows: one block per sample
+            parts.append(self._shift(lg[o:o + size * N], N, size))
+            o += size * N
+        return w0, lx0, np.concatenate(parts)
 
     def _step_member(self, m, y, r):
         s = self.settings
         nx, N = self._nlp_dims
         a = self.disturbance_filter
         m["d"] = (1 - a) * m["d"] + a * (y - m["x"][:4])
-        par = np.concatenate([m["x"], m["d"], m["u_prev"], np.tile(r, N)])
-        if m["w"] is None:
-            xs = np.tile(m["x"], N + 1)
-            m["w"] = np.concatenate([xs, np.tile(m["u_prev"], N), np.zeros(10)])
+        r_adm, clipped = self._admissible_reference(r)
+        m["clipped"] = clipped
+        par = np.concatenate([m["x"], m["d"], m["u_prev"], np.tile(r_adm, N)])
         t0 = time.perf_counter()
         try:
-            sol = self._solver(x0=m["w"], p=par, lbx=self._lbz, ubx=self._ubz, lbg=self._lbg, ubg=self._ubg)
+            w0, lx0, lg0 = self._guess(m)
+            args = {"x0": w0, "p": par, "lbx": self._lbz, "ubx": self._ubz, "lbg": self._lbg, "ubg": self._ubg}
+            if lx0 is not None and self._dual_warm:
+                args.update(lam_x0=lx0, lam_g0=lg0)
+            sol = self._solver(**args)
             stats = self._solver.stats()
             native = stats.get("return_status", "")
             iters = int(stats.get("iter_count", 0))
@@ -211,16 +405,19 @@ class NMPC(Controller):
             sol, status, iters = None, "error", 0
         ts = time.perf_counter() - t0
         fallback = status != "ok"
+        slack = np.nan
         if not fallback:
             w = np.array(sol["x"]).ravel()
             U = w[nx * (N + 1):nx * (N + 1) + N_U * N].reshape(N, N_U)
-            if not np.all(np.isfinite(U)):
+            if not np.all(np.isfinite(w)):
                 fallback, status = True, "invalid_solution"
         if not fallback:
-            m["w"] = w
+            m["w"], m["lam_x"], m["lam_g"] = w, np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel()
             m["plan"], m["age"] = U, 0
             u = U[0]
+            slack = float(np.max(w[-N_SLACK:]))
         else:
+            m["w"] = None  # restart cold next time
             if m["plan"] is not None and m["age"] + 1 < N:
                 m["age"] += 1
                 u = m["plan"][m["age"]]
@@ -230,4 +427,4 @@ class NMPC(Controller):
         u = np.clip(np.clip(u, m["u_prev"] - s.du_max, m["u_prev"] + s.du_max), self.u_min, self.u_max)
         m["x"] = np.array(self._F(m["x"], u)).ravel()
         m["u_prev"] = u
-        return u, status, fallback, iters, ts
+        return u, status, fallback, iters, ts, slack

@@ -1,0 +1,132 @@
+"""Robustness to plant uncertainty: Monte Carlo of every registered controller (issue 6).
+
+Every controller of :data:`mimo_cmp.controllers.registry.REGISTRY` (read at
+run time, so newly registered controllers are included) is designed once on
+the nominal head and run on the same perturbed heads
+(:func:`mimo_cmp.robustness.run`: +-15 % on resistance, volume, valve gain,
+wall displacement, creep gain and creep time constant), on the alternating
+profile step 1.5 -> (1.9, 1.5, 1.9, 1.5) psi (2.5 s). Writes:
+
+* ``robustness_plants.csv``: one row per (controller, plant);
+* ``robustness_summary.csv`` / ``.md``: per controller, the share meeting the
+  paper's spec (response time < 1.5 s, steady-state error < 0.02 psi) and
+  the median / p90 / max of the metrics, with a note where a controller was
+  run on fewer plants (:data:`mimo_cmp.robustness.PLANT_CAPS`);
+* ``robustness.png``: the distributions and the shares;
+* ``manifest.json``.
+
+200 plants by default, ``--full`` 1000, ``--quick`` 4 plants and two cheap
+controllers (for the tests). ``--backend serial|joblib|dask``: with
+``dask`` and no ``--scheduler`` address, a local
+``dask.distributed.LocalCluster`` is started (one single-threaded worker
+process per core, or ``--n-jobs``) and closed at the end.
+"""
+
+from __future__ import annotations
+
+import os
+
+from mimo_cmp import robustness
+from mimo_cmp.sweep import DEFAULT_RANGES, SPEC_RESPONSE_TIME_S, SPEC_SSE_PSI
+
+DESCRIPTION = ("Monte Carlo over plant uncertainty (+-15 % time constants, gains, coupling, creep) for every "
+               "registered controller: share meeting the paper's spec, distributions (serial, joblib or Dask)")
+
+#: plants per controller: default, --full, --quick
+N_DEFAULT, N_FULL, N_QUICK = 200, 1000, 4
+#: controllers of --quick (cheap to design and to run)
+QUICK_NAMES = ("pi_paper_t2", "lqi")
+
+
+def _positive_int(text):
+    import argparse
+
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def add_arguments(parser):
+    parser.add_argument("--full", action="store_true", help=f"{N_FULL} plants per controller (default {N_DEFAULT})")
+    parser.add_argument("--n-plants", type=_positive_int, default=None, metavar="N",
+                        help="plants per controller (overrides --full / --quick)")
+    parser.add_argument("--controllers", default=None, metavar="A,B,...",
+                        help="comma-separated registry names (default: every registered controller)")
+    parser.add_argument("--backend", choices=("serial", "joblib", "dask"), default="joblib",
+                        help="where the tasks run (default joblib on all local cores)")
+    parser.add_argument("--n-jobs", type=int, default=-1, metavar="N",
+                        help="joblib workers, or local Dask workers (default -1: all cores)")
+    parser.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                        help="Dask scheduler address (tcp://host:8786); default: start a LocalCluster")
+    parser.add_argument("--no-caps", action="store_true",
+                        help="run every controller on every plant (ignore PLANT_CAPS)")
+
+
+def _names(args, quick):
+    from mimo_cmp.controllers.registry import REGISTRY
+
+    if args.controllers:
+        return [n.strip() for n in args.controllers.split(",") if n.strip()]
+    if quick:
+        return [n for n in QUICK_NAMES if n in REGISTRY]
+    return list(REGISTRY)
+
+
+def _n_plants(args, quick):
+    if args.n_plants is not None:
+        return args.n_plants
+    return N_QUICK if quick else N_FULL if args.full else N_DEFAULT
+
+
+def _run(ctx, args, names, n, client):
+    return robustness.run(names, n_plants=n, seed=ctx.seed, backend=args.backend, n_jobs=args.n_jobs,
+                          client=client, max_plants={} if args.no_caps else None)
+
+
+def run(ctx, args):
+    quick = ctx.quick
+    names = _names(args, quick)
+    n = _n_plants(args, quick)
+    scenario = robustness.default_scenario()
+    ctx.record(controllers=names, n_plants=n, seed=ctx.seed, backend=args.backend, n_jobs=args.n_jobs,
+               scheduler=args.scheduler, ranges=DEFAULT_RANGES, scenario=scenario.to_dict(),
+               scenario_from_psi=robustness.SCENARIO_FROM_PSI, scenario_to_psi=robustness.SCENARIO_TO_PSI,
+               spec={"response_time_s": SPEC_RESPONSE_TIME_S, "sse_psi": SPEC_SSE_PSI},
+               plant_caps={} if args.no_caps else robustness.PLANT_CAPS, batch_size=robustness.BATCH_SIZE,
+               design="each controller designed once on Plant.default() (the nominal head)")
+    ctx.log(f"Monte Carlo: {len(names)} controllers x {n} plants, backend {args.backend} ...")
+    if args.backend == "dask":
+        from dask.distributed import Client, LocalCluster
+
+        if args.scheduler:
+            with Client(args.scheduler) as client:
+                df = _run(ctx, args, names, n, client)
+        else:
+            workers = (os.cpu_count() or 1) if args.n_jobs < 1 else args.n_jobs
+            with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                              dashboard_address=None) as cluster, Client(cluster) as client:
+                df = _run(ctx, args, names, n, client)
+            ctx.record(dask_local_workers=workers)
+    else:
+        df = _run(ctx, args, names, n, None)
+
+    path = ctx.out_dir / "robustness_plants.csv"
+    df.to_csv(path, index=False, float_format="%.10g")
+    ctx.files.append(path.name)
+    summ = robustness.summary(df)
+    ctx.write_table("robustness_summary", summ,
+                    title=f"Monte Carlo over plant uncertainty ({n} plants, +-15 %): profile step "
+                          f"{list(robustness.SCENARIO_FROM_PSI)} -> {list(robustness.SCENARIO_TO_PSI)} psi; "
+                          f"spec: response time < {SPEC_RESPONSE_TIME_S} s and steady-state error < "
+                          f"{SPEC_SSE_PSI} psi")
+    robustness.plot(df, ctx.out_dir / "robustness.png")
+    ctx.files.append("robustness.png")
+    ctx.record(plant_counts=df.attrs["plant_counts"], designs=df.attrs["designs"],
+               monte_carlo_wall_time_s=round(df.attrs["wall_time_s"], 3))
+    worst = summ.loc[summ["share_meets_spec"].idxmin()]
+    ctx.log(f"{len(df)} closed loops in {df.attrs['wall_time_s']:.1f} s; lowest share meeting spec: "
+            f"{worst['controller']} {worst['share_meets_spec']:.3f}")

@@ -1,0 +1,162 @@
+"""The controller comparison study (mimo_cmp.studies.comparison): coverage, notes, ranking, bound, reproducibility."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from mimo_cmp import scenarios as S
+from mimo_cmp.cli import main
+from mimo_cmp.controllers.registry import REGISTRY
+from mimo_cmp.plants.params import Plant
+from mimo_cmp.studies import comparison as C
+
+CHEAP = ["pi_paper_t2", "lqi"]
+METRICS = C.COLUMNS[5:21]
+
+
+@pytest.fixture(scope="module")
+def quick():
+    entries = S.suite(quick=True)
+    table, timing, traces, _ = C.compare(CHEAP, entries, budget={"lqi": ("dist_leak_c1", "single_c1_1psi")},
+                                         bounds={})
+    return entries, table, timing, traces
+
+
+def test_table_covers_every_controller_and_scenario_with_notes(quick):
+    entries, table, timing, _ = quick
+    assert list(table.columns) == C.COLUMNS
+    assert len(table) == len(CHEAP) * len(entries)
+    assert set(zip(table.controller, table.scenario)) == {(c, e.name) for c in CHEAP for e in entries}
+    for row in table.itertuples(index=False):
+        missing = [c for c in METRICS if math.isnan(getattr(row, c))]
+        if missing:  # a cell that cannot be computed is explained, never silently missing
+            assert row.note, (row.controller, row.scenario, missing)
+    # the budget: lqi ran only two scenarios, the others say why
+    skipped = table[(table.controller == "lqi") & ~table.scenario.isin(["dist_leak_c1", "single_c1_1psi"])]
+    assert len(skipped) == len(entries) - 2
+    assert skipped["note"].str.contains("budget").all() and skipped["iae_psi_s"].isna().all()
+    # wall-clock times are not in the main table
+    assert not any("us" in c or "time_per" in c for c in table.columns)
+    assert {"step_median_us", "step_p99_us"} <= set(timing.columns)
+
+
+def test_metrics_are_physical(quick):
+    entries, table, _, traces = quick
+    ran = table[~table["iae_psi_s"].isna()]
+    assert (ran["iae_psi_s"] > 0).all() and (ran["effort_v"] > 0).all()
+    assert (ran["dp_excess_peak_psi"] >= 0).all() and (ran["p_excess_peak_psi"] >= 0).all()
+    steps = ran[ran.scenario.isin([e.name for e in entries if e.is_step])]
+    assert np.isfinite(steps["response_time_s"]).all() and (steps["response_time_s"] > 0).all()
+    assert (steps["sse_psi"] < 0.02).all()  # the paper's accuracy spec, every controller with integral action
+    ev = ran[ran.scenario.isin([e.name for e in entries if e.t_event is not None])]
+    assert (ev["event_peak_dev_psi"] > 0).all() and ev["response_time_s"].isna().all()
+    # a 0 kPa reading for 0.3 s drives a feedback loop to open the valve: the true pressure rises by > 0.5 psi
+    drop = ran[ran.scenario == "fault_sensor_dropout_c3"]
+    assert (drop["event_peak_dev_psi"] > 0.5).all()
+    # traces: true pressures, (n, 4) kPa, starting at the scenario's p0
+    e = entries[0]
+    assert traces[("pi_paper_t2", e.name)].shape == (e.scenario.n_steps, 4)
+    assert np.allclose(traces[("pi_paper_t2", e.name)][0], e.scenario.p0)
+
+
+def test_ranking_is_consistent_with_the_table(quick):
+    _, table, _, _ = quick
+    for scen, sub in table.groupby("scenario"):
+        col = sub["primary_metric"].iloc[0]
+        ran = sub[~sub[col].isna()]
+        assert (sub[sub[col].isna()]["rank"].isna()).all()
+        best = ran[col].min()
+        assert set(ran.loc[ran["rank"] == 1, "controller"]) == set(ran.loc[ran[col] == best, "controller"])
+        for a in ran.itertuples():
+            for b in ran.itertuples():
+                if getattr(a, col) < getattr(b, col):
+                    assert a.rank < b.rank
+    summ = C.ranking_summary(table)
+    for r in summ.itertuples():
+        sub = table[(table.controller == r.controller) & ~table["rank"].isna()]
+        assert r.n_ranked == len(sub) and r.n_wins == int((sub["rank"] == 1).sum())
+        assert r.mean_rank == pytest.approx(sub["rank"].mean())
+    assert list(summ["mean_rank"]) == sorted(summ["mean_rank"])
+    assert summ.loc[summ.controller == "lqi", "note"].iloc[0].startswith("ranked on 2 of")
+    w = C.winners(table)
+    for r in w.itertuples():
+        sub = table[(table.scenario == r.scenario) & (table["rank"] == 1)]
+        assert r.winner == ", ".join(sorted(sub.controller))
+
+
+def test_inf_response_ranks_last_and_nan_is_not_ranked():
+    df = pd.DataFrame({"scenario": ["s"] * 4, "primary_metric": ["response_time_s"] * 4,
+                       "response_time_s": [0.5, math.inf, 0.5, math.nan], "controller": list("abcd")})
+    C.rank_table(df)
+    assert df["rank"].tolist()[:3] == [1, 3, 1] and math.isnan(df["rank"].iloc[3])
+
+
+def test_a_controller_that_raises_gets_a_note(monkeypatch):
+    def broken_design(plant, dt=0.01):
+        raise RuntimeError("cannot design")
+
+    class Exploding(type(REGISTRY["pi_paper_t2"](None))):
+        def step(self, y, r):
+            raise FloatingPointError("boom")
+
+    monkeypatch.setitem(REGISTRY, "broken_design", broken_design)
+    monkeypatch.setitem(REGISTRY, "broken_step", lambda plant, dt=0.01: Exploding())
+    entries = S.suite(quick=True)[:2]
+    table, _, _, _ = C.compare(["broken_design", "broken_step", "pi_paper_t2"], entries)
+    assert table.loc[table.controller == "broken_design", "note"].str.contains("design raised RuntimeError").all()
+    assert table.loc[table.controller == "broken_step", "note"].str.contains("simulation raised").all()
+    assert table.loc[table.controller != "pi_paper_t2", "iae_psi_s"].isna().all()
+    assert table.loc[table.controller == "pi_paper_t2", "iae_psi_s"].notna().all()  # the others still run
+
+
+def test_time_optimal_bound_is_below_every_controller():
+    """A bound that a controller beats is a wrong bound (quick suite's step scenarios, cheap controllers)."""
+    # the cheapest bound (a few s): the profile step from a uniform 1.5 psi, where coupling matters most
+    entries = [S.profile_step("profile_1.5_to_2121")]
+    bounds = C.time_optimal_bounds(entries, Plant.default().head, n_jobs=2)
+    table, _, _, _ = C.compare(["pi_paper_t2", "pi_paper_t3", "lqi"], entries, bounds=bounds)
+    for e in entries:
+        b = bounds[e.name]
+        assert b["status"] == "optimal" and b["verified"] and 0 < b["t_opt_s"] < 1.0
+        assert b["t_opt_s"] >= b["mass_bound_s"] - 1e-12  # above the rigorous (weak) mass bound
+    assert table["ratio_to_t_opt"].notna().all()
+    assert (table["response_time_true_s"] > table["t_opt_s"]).all()
+    assert (table["ratio_to_t_opt"] > 1.0).all()
+
+
+def test_bound_cache_is_keyed_by_the_inputs(tmp_path, monkeypatch):
+    calls = []
+
+    def fake_task(head, p0, r):  # stands in for the minutes of IPOPT: a number that depends on the inputs
+        calls.append(np.asarray(r).copy())
+        return {"t_opt_s": float(np.max(r)) / 100, "status": "optimal", "verified": True, "n_star": 1,
+                "mass_bound_s": 0.0, "wall_s": 0.0}
+
+    monkeypatch.setattr(C, "_bound_task", fake_task)
+    entries = [S.profile_step("profile_1.5_to_2121"), S.uniform_step(1.0)]
+    path = tmp_path / "cache.json"
+    head = Plant.default().head
+    first = C.time_optimal_bounds(entries, head, cache_path=path, n_jobs=1)
+    assert len(calls) == 2 and not any(v["cached"] for v in first.values())
+    again = C.time_optimal_bounds(entries + [S.uniform_step(2.0)], head, cache_path=path, n_jobs=1)
+    assert len(calls) == 3  # only the new scenario was computed
+    for e in entries:
+        assert again[e.name]["cached"] and again[e.name]["t_opt_s"] == first[e.name]["t_opt_s"]
+    other = C.time_optimal_bounds(entries, head.replace(volume=np.asarray(head.volume) * 1.1), cache_path=path,
+                                  n_jobs=1)
+    assert len(calls) == 5 and not any(v["cached"] for v in other.values())  # another head: recomputed
+    C.time_optimal_bounds(entries, head, cache_path=path, n_jobs=1, recompute=True)
+    assert len(calls) == 7
+
+
+def test_two_runs_give_identical_main_tables(tmp_path):
+    argv = ["run", "comparison", "--quick", "--quiet", "--no-bounds", "--no-robustness", "--controllers", *CHEAP]
+    for k in (1, 2):
+        assert main([*argv, "--out", str(tmp_path / str(k))]) == 0
+    a, b = (tmp_path / k / "comparison" for k in ("1", "2"))
+    for name in ("comparison.csv", "ranking.csv", "winners.csv"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    for name in ("responses.png", "heatmap.png", "timing.csv", "manifest.json"):
+        assert (a / name).is_file()
