@@ -1,6 +1,8 @@
 """The controller comparison study (mimo_cmp.studies.comparison): coverage, notes, ranking, bound, reproducibility."""
 
 import math
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -11,6 +13,7 @@ from mimo_cmp.cli import main
 from mimo_cmp.controllers.registry import REGISTRY
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.studies import comparison as C
+from mimo_cmp.units import kpa_to_psi
 
 CHEAP = ["pi_paper_t2", "lqi"]
 METRICS = C.COLUMNS[5:21]
@@ -78,8 +81,13 @@ def test_ranking_is_consistent_with_the_table(quick):
         sub = table[(table.controller == r.controller) & ~table["rank"].isna()]
         assert r.n_ranked == len(sub) and r.n_wins == int((sub["rank"] == 1).sum())
         assert r.mean_rank == pytest.approx(sub["rank"].mean())
-    assert list(summ["mean_rank"]) == sorted(summ["mean_rank"])
-    assert summ.loc[summ.controller == "lqi", "note"].iloc[0].startswith("ranked on 2 of")
+    full = summ[summ["n_ranked"] == table["scenario"].nunique()]
+    assert list(full["mean_rank"]) == sorted(full["mean_rank"])
+    assert list(full["position"]) == list(range(1, len(full) + 1))
+    # a controller ranked on fewer scenarios comes after the others, without a position
+    lqi = summ[summ.controller == "lqi"].iloc[0]
+    assert lqi["note"].startswith("ranked on 2 of") and math.isnan(lqi["position"])
+    assert summ.index[summ.controller == "lqi"][0] > full.index.max()
     w = C.winners(table)
     for r in w.itertuples():
         sub = table[(table.scenario == r.scenario) & (table["rank"] == 1)]
@@ -111,19 +119,54 @@ def test_a_controller_that_raises_gets_a_note(monkeypatch):
     assert table.loc[table.controller == "pi_paper_t2", "iae_psi_s"].notna().all()  # the others still run
 
 
-def test_time_optimal_bound_is_below_every_controller():
-    """A bound that a controller beats is a wrong bound (quick suite's step scenarios, cheap controllers)."""
-    # the cheapest bound (a few s): the profile step from a uniform 1.5 psi, where coupling matters most
-    entries = [S.profile_step("profile_1.5_to_2121")]
-    bounds = C.time_optimal_bounds(entries, Plant.default().head, n_jobs=2)
-    table, _, _, _ = C.compare(["pi_paper_t2", "pi_paper_t3", "lqi"], entries, bounds=bounds)
-    for e in entries:
-        b = bounds[e.name]
+#: the time-optimal bounds of the default suite's step scenarios, as the study caches them (keyed by head, p0, r,
+#: settings and package version). Regenerate: mimo-cmp run comparison --recompute-bounds, then copy
+#: results/comparison/time_optimal_cache.json here (without the wall_s entries).
+BOUNDS_REFERENCE = Path(__file__).parent / "data" / "time_optimal_bounds.json"
+
+
+def _reference_bounds(entries, tmp_path):
+    cache = tmp_path / "cache.json"
+    shutil.copy(BOUNDS_REFERENCE, cache)
+    bounds = C.time_optimal_bounds(entries, Plant.default().head, cache_path=cache, n_jobs=1)
+    stale = [k for k, v in bounds.items() if not v["cached"]]
+    assert not stale, f"tests/data/time_optimal_bounds.json is stale for {stale} (see BOUNDS_REFERENCE)"
+    return bounds
+
+
+def test_reference_bound_matches_a_fresh_solve(tmp_path):
+    """The reference file is what time_optimal_response gives now (the cheapest step: a few s of IPOPT)."""
+    e = S.profile_step("profile_1.5_to_2121")
+    ref = _reference_bounds([e], tmp_path)[e.name]
+    fresh = C.time_optimal_bounds([e], Plant.default().head, n_jobs=1)[e.name]
+    assert fresh["status"] == "optimal" and fresh["verified"] and not fresh["cached"]
+    assert fresh["t_opt_s"] == pytest.approx(ref["t_opt_s"], abs=1e-9)
+    assert fresh["n_star"] == ref["n_star"]
+
+
+def test_time_optimal_bound_is_below_every_controller_on_every_step_scenario(tmp_path):
+    """Acceptance: a bound that a controller beats is a wrong bound.
+
+    Every registered controller on every step scenario of the default suite (the two per-step
+    solvers of the study's budget, NMPC and cvxpy, on the budget's step scenarios), true
+    pressures, against the bounds of the reference file.
+    """
+    steps = [e for e in S.suite() if e.is_step]
+    assert len(steps) == 10
+    bounds = _reference_bounds(steps, tmp_path)
+    for b in bounds.values():
         assert b["status"] == "optimal" and b["verified"] and 0 < b["t_opt_s"] < 1.0
         assert b["t_opt_s"] >= b["mass_bound_s"] - 1e-12  # above the rigorous (weak) mass bound
-    assert table["ratio_to_t_opt"].notna().all()
-    assert (table["response_time_true_s"] > table["t_opt_s"]).all()
-    assert (table["ratio_to_t_opt"] > 1.0).all()
+    budget = {n: C.BUDGET_SCENARIOS for n in C.DEFAULT_BUDGET}
+    table, _, _, _ = C.compare(list(REGISTRY), steps, bounds=bounds, budget=budget)
+    ran = table[table["n_seeds"] > 0]
+    assert set(ran.controller) == set(REGISTRY)
+    for name in C.DEFAULT_BUDGET:  # the budgeted ones ran the budget's step scenarios
+        assert set(ran.loc[ran.controller == name, "scenario"]) == {e.name for e in steps} & set(C.BUDGET_SCENARIOS)
+    assert ran["ratio_to_t_opt"].notna().all()
+    slower = ran["response_time_true_s"] > ran["t_opt_s"]
+    assert slower.all(), ran.loc[~slower, ["controller", "scenario", "response_time_true_s", "t_opt_s"]]
+    assert (ran["ratio_to_t_opt"] > 1.0).all()
 
 
 def test_bound_cache_is_keyed_by_the_inputs(tmp_path, monkeypatch):
@@ -160,3 +203,57 @@ def test_two_runs_give_identical_main_tables(tmp_path):
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
     for name in ("responses.png", "heatmap.png", "timing.csv", "manifest.json"):
         assert (a / name).is_file()
+
+
+def test_constrained_controllers_are_told_the_wall_allowance_they_are_judged_against():
+    from mimo_cmp import metrics
+    from mimo_cmp.controllers.registry import design_head, make
+    from mimo_cmp.sim.simulator import simulate
+
+    truth = Plant.default()
+    single, wall = S.single_chamber_step(1, 1.0), S.profile_step("profile_wall_limit")
+    # the schedule's allowance is the run's allowance
+    res = simulate(truth, make("pi_paper_t2", truth), single.scenario)
+    np.testing.assert_allclose(metrics.scenario_wall_allowance(single.scenario), metrics.wall_allowance(res))
+    # (0, 3.5, 0, 0) -> (1, 3.5, 0, 0) psi: walls (1,2), (2,3) allow 3.5 + 2 x 0.02 psi, (3,4) the 0.5 psi limit
+    np.testing.assert_allclose(kpa_to_psi(metrics.scenario_wall_allowance(single.scenario)), [3.54, 3.54, 0.5])
+    dh = design_head(truth)
+    mpc = make("mpc_daqp", dh)
+    groups = C.wall_limit_variants("mpc_daqp", mpc, [single, wall], dh)
+    assert len(groups) == 2
+    by_entry = {g[1][0].name: g for g in groups}
+    ctrl, _, note = by_entry[single.name]
+    assert ctrl is not mpc and kpa_to_psi(ctrl.settings.dp_max) == pytest.approx(3.54) and "3.54 psi" in note
+    ctrl, _, note = by_entry[wall.name]
+    assert ctrl is mpc and note == ""  # (1.0, 1.4, 1.8, 1.8) psi respects 0.5 psi: the default limit
+    pi = make("pi_paper_t2", dh)
+    assert C.wall_limit_variants("pi_paper_t2", pi, [single, wall], dh) == [(pi, [single, wall], "")]
+
+
+def test_only_the_mpc_family_takes_overrides():
+    from mimo_cmp.controllers.registry import design_head, make
+
+    dh = design_head(Plant.default())
+    assert make("mpc_osqp", dh, dp_max=10.0).settings.dp_max == 10.0
+    with pytest.raises(TypeError, match="no hyperparameter overrides"):
+        make("pi_paper_t2", dh, dp_max=10.0)
+
+
+def test_a_users_own_head_is_the_truth_with_params(tmp_path):
+    import json
+
+    base = Plant.default()
+    own = base.replace(head=base.head.replace(volume=np.asarray(base.head.volume) * 1.5))
+    toml = tmp_path / "my_head.toml"
+    own.to_toml(toml)
+    argv = ["run", "comparison", "--quick", "--quiet", "--no-bounds", "--no-robustness", "--controllers", "pi_paper_t2"]
+    assert main([*argv, "--out", str(tmp_path / "default")]) == 0
+    assert main([*argv, "--params", str(toml), "--out", str(tmp_path / "own")]) == 0
+    a = pd.read_csv(tmp_path / "default" / "comparison" / "comparison.csv")
+    b = pd.read_csv(tmp_path / "own" / "comparison" / "comparison.csv")
+    # 50 % more gas to move: every step is slower on the user's head
+    steps = a["response_time_s"].notna()
+    assert (b.loc[steps, "response_time_s"].to_numpy() > a.loc[steps, "response_time_s"].to_numpy()).all()
+    man = json.loads((tmp_path / "own" / "comparison" / "manifest.json").read_text())
+    blob = json.dumps(man)
+    assert str(toml) in blob

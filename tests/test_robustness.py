@@ -93,6 +93,17 @@ def test_sampled_plants_stay_inside_the_stated_ranges():
     assert spread.min() < 0.87 and spread.max() > 1.13
 
 
+def test_sampled_plants_centre_on_a_given_nominal_plant():
+    base = Plant.default()
+    own = base.replace(head=base.head.replace(volume=np.asarray(base.head.volume) * 1.3))
+    plants = rb.sample_plants(20, seed=2, nominal=own)
+    default = rb.sample_plants(20, seed=2)
+    for p, q in zip(plants, default):  # the same draws, around the other centre
+        np.testing.assert_allclose(np.asarray(p.head.volume) / np.asarray(q.head.volume), 1.3)
+    with pytest.raises(TypeError, match="nominal must be a Plant"):
+        rb.sample_plants(2, nominal=own.head)
+
+
 def test_summary_share_is_the_mean_of_meets_spec(serial):
     s = rb.summary(serial)
     assert list(s["controller"]) == NAMES

@@ -239,12 +239,40 @@ def wall_allowance(res, *, dp_max_psi=DEFAULT_DP_MAX_PSI, band_psi=DEFAULT_BAND_
     (3,) or (B, 3) ndarray, kPa
         Walls (1,2), (2,3), (3,4).
     """
-    if not dp_max_psi > 0:
-        raise ValueError("dp_max_psi must be > 0")
     r_dp = np.max(np.abs(np.diff(res.r, axis=-1)), axis=0)
     p0_dp = np.abs(np.diff(res.p[0], axis=-1))
-    asked = np.maximum(r_dp, p0_dp)
+    return _allowance(np.maximum(r_dp, p0_dp), dp_max_psi, band_psi)
+
+
+def _allowance(asked, dp_max_psi, band_psi):
+    if not dp_max_psi > 0:
+        raise ValueError("dp_max_psi must be > 0")
     return np.where(asked > psi_to_kpa(dp_max_psi), asked + 2.0 * psi_to_kpa(band_psi), psi_to_kpa(dp_max_psi))
+
+
+def scenario_wall_allowance(scenario, *, dp_max_psi=DEFAULT_DP_MAX_PSI, band_psi=DEFAULT_BAND_PSI):
+    """:func:`wall_allowance` from a scenario's schedule, before it is run, kPa.
+
+    The largest difference across each wall that the set points or the initial pressures
+    ask for; the same numbers :func:`wall_allowance` gives for a run of the scenario (whose
+    first true pressures are ``scenario.p0``). The comparison study gives it to the
+    controllers that take a wall limit (the MPC family), so that they are told the limit
+    they are judged against.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    dp_max_psi, band_psi : float, psi
+        As for :func:`wall_allowance`.
+
+    Returns
+    -------
+    (3,) ndarray, kPa
+        Walls (1,2), (2,3), (3,4).
+    """
+    r_dp = np.max(np.abs(np.diff(np.asarray(scenario.setpoints, dtype=float), axis=-1)), axis=0)
+    p0_dp = np.abs(np.diff(np.asarray(scenario.p0, dtype=float)))
+    return _allowance(np.maximum(r_dp, p0_dp), dp_max_psi, band_psi)
 
 
 def wall_dp_violation(res, *, dp_max_psi=DEFAULT_DP_MAX_PSI, setpoint_aware=True, t0=None, t1=None, signal="true"):

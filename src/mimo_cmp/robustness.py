@@ -105,8 +105,8 @@ def default_scenario(*, duration=SCENARIO_DURATION_S, dt=0.01) -> Scenario:
                              duration=duration, dt=dt, name="profile_1.5_to_1.9_1.5_1.9_1.5")
 
 
-def sample_plants(n_plants: int, *, seed: int = 0, ranges=None) -> list[Plant]:
-    """The true plants of :func:`run`: perturbed default heads with the default actuator and sensor.
+def sample_plants(n_plants: int, *, seed: int = 0, ranges=None, nominal=None) -> list[Plant]:
+    """The true plants of :func:`run`: perturbed nominal heads with the nominal actuator and sensor.
 
     Parameters
     ----------
@@ -116,13 +116,18 @@ def sample_plants(n_plants: int, *, seed: int = 0, ranges=None) -> list[Plant]:
         Seed of :func:`mimo_cmp.sweep.perturbed_heads`.
     ranges : dict, optional
         Field -> (low factor, high factor); default :data:`DEFAULT_RANGES` (+-15 %).
+    nominal : Plant, optional
+        Centre of the uncertainty set (default ``Plant.default()``; e.g. a user's head from
+        ``Plant.from_toml``).
 
     Returns
     -------
     list of Plant
-        Plant ``i`` depends on ``seed`` and ``i`` only.
+        Plant ``i`` depends on ``seed``, ``i`` and ``nominal`` only.
     """
-    nominal = Plant.default()
+    nominal = Plant.default() if nominal is None else nominal
+    if not isinstance(nominal, Plant):
+        raise TypeError(f"nominal must be a Plant, got {type(nominal).__name__}")
     return [nominal.replace(head=h) for h in perturbed_heads(nominal.head, n_plants, seed=seed, ranges=ranges)]
 
 
@@ -173,9 +178,9 @@ def _sim_task(task):
     """Worker: one (controller, chunk of plants) batched run -> list of row dicts."""
     from mimo_cmp.controllers.registry import make
 
-    name, blob, design_plant, scenario, heads, seeds, first_index, signal = task
+    name, blob, design_plant, scenario, heads, seeds, first_index, signal, nominal = task
     ctrl = pickle.loads(blob) if blob is not None else make(name, design_plant, scenario.dt)
-    rows = closed_loop_rows(ctrl, scenario, heads, seeds, first_index=first_index, signal=signal)
+    rows = closed_loop_rows(ctrl, scenario, heads, seeds, first_index=first_index, signal=signal, base=nominal)
     for r in rows:
         r["controller"] = name
     return rows
@@ -199,7 +204,7 @@ def _plant_counts(names, n_plants, max_plants):
 
 
 def run(controllers, scenario=None, n_plants=200, *, seed=0, backend="joblib", n_jobs=-1, client=None,
-        batch_size=BATCH_SIZE, max_plants=None, ranges=None, design_plant=None, signal="measured"):
+        batch_size=BATCH_SIZE, max_plants=None, ranges=None, design_plant=None, signal="measured", nominal=None):
     """Monte Carlo of registered controllers over perturbed heads.
 
     Parameters
@@ -230,6 +235,8 @@ def run(controllers, scenario=None, n_plants=200, *, seed=0, backend="joblib", n
         The design model of every controller (default ``Plant.default()``, the nominal head).
     signal : {"measured", "true"}
         Pressures the metrics use (default the sensor readings).
+    nominal : Plant, optional
+        Centre of the uncertainty set (:func:`sample_plants`; default ``Plant.default()``).
 
     Returns
     -------
@@ -269,10 +276,11 @@ def run(controllers, scenario=None, n_plants=200, *, seed=0, backend="joblib", n
     blobs = {n: b for n, b, _ in designed}
     info = {n: d for n, _, d in designed}
 
-    heads = [p.head for p in sample_plants(n_plants, seed=seed, ranges=ranges)]
+    nominal = Plant.default() if nominal is None else nominal
+    heads = [p.head for p in sample_plants(n_plants, seed=seed, ranges=ranges, nominal=nominal)]
     seeds = plant_noise_seeds(n_plants, seed)
     tasks = [(n, blobs[n], design_plant, scenario, heads[i:min(i + batch_size, counts[n])],
-              seeds[i:min(i + batch_size, counts[n])], i, signal)
+              seeds[i:min(i + batch_size, counts[n])], i, signal, nominal)
              for n in names for i in range(0, counts[n], batch_size)]
     # the capped controllers are the slow ones: start their tasks first (smallest cap first) so that
     # no long task is left for the end; the results are put back in order, so nothing else changes

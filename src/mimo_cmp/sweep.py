@@ -191,7 +191,8 @@ def plant_noise_seeds(n: int, seed: int) -> list[int]:
     return np.random.default_rng([int(seed), 1]).integers(0, 2**31 - 1, size=int(n)).tolist()
 
 
-def closed_loop_rows(controller, scenario: Scenario, heads, seeds, *, first_index=0, signal="measured") -> list:
+def closed_loop_rows(controller, scenario: Scenario, heads, seeds, *, first_index=0, signal="measured",
+                     base=None) -> list:
     """One batched closed-loop run of ``controller`` on ``heads``: one metric dict per plant.
 
     Parameters
@@ -207,6 +208,8 @@ def closed_loop_rows(controller, scenario: Scenario, heads, seeds, *, first_inde
         Plant index of ``heads[0]`` (the ``plant`` entries count on from it).
     signal : {"measured", "true"}
         Pressures the metrics use.
+    base : Plant, optional
+        Actuator and sensor of every true plant (default ``Plant.default()``).
 
     Returns
     -------
@@ -219,7 +222,7 @@ def closed_loop_rows(controller, scenario: Scenario, heads, seeds, *, first_inde
     """
     from mimo_cmp.sim.simulator import simulate
 
-    nominal = Plant.default()
+    nominal = Plant.default() if base is None else base
     plants = [nominal.replace(head=h) for h in heads]
     res = simulate(plants, controller, scenario, seeds=list(seeds))
     rt = metrics.response_time(res, signal=signal)  # (B, 4)

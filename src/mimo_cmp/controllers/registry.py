@@ -74,7 +74,7 @@ from mimo_cmp.plants.params import Plant
 from mimo_cmp.units import psi_to_kpa
 
 __all__ = ["REGISTRY", "DESIGN_P_OP_PSI", "MID_P_OP_PSI", "OMEGA_C", "MPC_SETTINGS", "MPC_BACKENDS", "design_head",
-           "design_model", "make", "sequential_gains"]
+           "design_model", "make", "sequential_gains", "supports_overrides"]
 
 #: Operating point of the design linearisation, psi.
 DESIGN_P_OP_PSI = (1.5, 1.5, 1.5, 1.5)
@@ -193,22 +193,27 @@ def _lqi(plant_or_model, dt=0.01):
 
 
 def _mpc(backend):
-    def make_mpc(plant_or_model, dt=0.01):
+    def make_mpc(plant_or_model, dt=0.01, **overrides):
         from mimo_cmp.controllers.mpc import MPC
 
-        return MPC(backend=backend, dt=dt, **MPC_SETTINGS).design(design_model(plant_or_model))
+        return MPC(backend=backend, dt=dt, **{**MPC_SETTINGS, **overrides}).design(design_model(plant_or_model))
 
     make_mpc.__name__ = f"make_mpc_{backend.replace(':', '_')}"
     return make_mpc
 
 
-def _nmpc(plant_or_model, dt=0.01):
+def _nmpc(plant_or_model, dt=0.01, **overrides):
     from mimo_cmp.controllers.mpc.nmpc import NMPC
 
     if not isinstance(plant_or_model, Plant):
         raise TypeError("nmpc predicts with the nonlinear head: give a Plant (design head), "
                         f"not a {type(plant_or_model).__name__}")
-    return NMPC(head=plant_or_model, dt=dt, **MPC_SETTINGS).design()
+    return NMPC(head=plant_or_model, dt=dt, **{**MPC_SETTINGS, **overrides}).design()
+
+
+def supports_overrides(name) -> bool:
+    """Whether :func:`make` accepts hyperparameter overrides for ``name`` (the MPC family)."""
+    return name in MPC_BACKENDS or name == "nmpc"
 
 
 #: name -> factory(plant_or_model, dt) -> designed Controller
@@ -229,12 +234,34 @@ REGISTRY = {
 }
 
 
-def make(name, plant_or_model, dt=0.01):
-    """Build the registered controller ``name`` (``KeyError`` lists the names)."""
+def make(name, plant_or_model, dt=0.01, **overrides):
+    """Build the registered controller ``name`` (``KeyError`` lists the names).
+
+    Parameters
+    ----------
+    name : str
+        Registry name.
+    plant_or_model : Plant or LinearModel
+        What the controller is designed on (see the module docstring).
+    dt : float, s
+        Sample time.
+    **overrides
+        Only for the model predictive controllers (:data:`MPC_BACKENDS` and ``nmpc``):
+        hyperparameters over :data:`MPC_SETTINGS`, e.g. ``dp_max=`` (kPa). Any other
+        controller given overrides raises ``TypeError``.
+
+    Returns
+    -------
+    Controller
+        Designed, with ``name`` set.
+    """
     try:
         factory = REGISTRY[name]
     except KeyError:
         raise KeyError(f"unknown controller {name!r}; registered: {', '.join(REGISTRY)}") from None
-    ctrl = factory(plant_or_model, dt)
+    if overrides and not supports_overrides(name):
+        raise TypeError(f"{name} takes no hyperparameter overrides (got {sorted(overrides)}); only the MPCs do: "
+                        f"{', '.join([*MPC_BACKENDS, 'nmpc'])}")
+    ctrl = factory(plant_or_model, dt, **overrides)
     ctrl.name = name
     return ctrl

@@ -65,10 +65,10 @@ DESCRIPTION = ("Controller comparison: every registered controller on the scenar
 #: controllers (registry names) whose step is an expensive per-member solve: scenarios they run by default
 #: (measured per-step costs on this 2-core machine: cvxpy ~18 ms, NMPC ~28 ms, against 0.4-1.3 ms for the
 #: direct QP backends; a scenario is 400 steps, an event scenario 800 with its event-free twin)
-DEFAULT_BUDGET = {
-    "nmpc": ("uniform_1psi", "profile_wall_limit"),
-    "mpc_cvxpy": ("uniform_1psi", "profile_wall_limit"),
-}
+#: (one scenario of every group: about 80 s for the NMPC and 60 s for cvxpy)
+BUDGET_SCENARIOS = ("single_c2_1psi", "uniform_1psi", "profile_wall_limit", "recipe", "dist_leak_c1",
+                    "fault_valve_stick_c1")
+DEFAULT_BUDGET = {"nmpc": BUDGET_SCENARIOS, "mpc_cvxpy": BUDGET_SCENARIOS}
 #: controllers of the Monte Carlo in the default mode (the cheap, vectorised ones plus one MPC)
 ROBUST_DEFAULT = ("pi_paper_t2", "pi_tuned", "static_decoupler", "dynamic_ideal", "svd", "lqi", "mpc_daqp")
 #: primary ranking metric per scenario kind
@@ -338,7 +338,15 @@ def rank_table(df):
 
 
 def ranking_summary(df):
-    """Per controller: scenarios run and won, mean rank; sorted by mean rank (then name)."""
+    """Per controller: scenarios run and won, mean rank, worst wall excess, fallbacks.
+
+    Controllers ranked on every scenario come first, sorted by mean rank (then name), with
+    positions 1, 2, ...; a controller ranked on fewer scenarios (budget, failures) follows
+    without a position (``NaN``): its mean rank is over a different set of scenarios and
+    not comparable. ``max_dp_excess_psi`` is over the scenarios without faults,
+    ``max_dp_excess_fault_psi`` over the fault scenarios (a frozen or dropped sensor
+    misleads every controller).
+    """
     import pandas as pd
 
     n_scen = df["scenario"].nunique()
@@ -346,19 +354,24 @@ def ranking_summary(df):
     for name, sub in df.groupby("controller", sort=False):
         ranked = sub[~sub["rank"].isna()]
         steps = sub[~sub["ratio_to_t_opt"].isna()]
-        note = "" if len(ranked) == n_scen else f"ranked on {len(ranked)} of {n_scen} scenarios (see notes)"
+        note = "" if len(ranked) == n_scen else (f"ranked on {len(ranked)} of {n_scen} scenarios (see notes): "
+                                                  "mean rank not comparable, no position")
         rows.append({
             "controller": name, "n_ranked": len(ranked), "n_wins": int((ranked["rank"] == 1).sum()),
             "mean_rank": float(ranked["rank"].mean()) if len(ranked) else math.nan,
             "median_ratio_to_t_opt": float(steps["ratio_to_t_opt"].median()) if len(steps) else math.nan,
-            "max_dp_excess_psi": float(sub["dp_excess_peak_psi"].max()),
+            "max_dp_excess_psi": float(sub.loc[sub["group"] != "fault", "dp_excess_peak_psi"].max()),
+            "max_dp_excess_fault_psi": float(sub.loc[sub["group"] == "fault", "dp_excess_peak_psi"].max()),
             "total_fallbacks": int(sub.loc[sub["n_fallback"] > 0, "n_fallback"].sum()),
             "note": note,
         })
     out = pd.DataFrame(rows)
-    out = out.sort_values(["mean_rank", "controller"], na_position="last", kind="mergesort").reset_index(drop=True)
-    out.insert(0, "position", np.arange(1, len(out) + 1))
-    return out
+    out["_partial"] = out["n_ranked"] < n_scen
+    out = out.sort_values(["_partial", "mean_rank", "controller"], na_position="last",
+                          kind="mergesort").reset_index(drop=True)
+    n_full = int((~out["_partial"]).sum())
+    out.insert(0, "position", np.concatenate([np.arange(1, n_full + 1), np.full(len(out) - n_full, np.nan)]))
+    return out.drop(columns="_partial")
 
 
 def winners(df):
@@ -374,6 +387,44 @@ def winners(df):
                      "value": float(best[col].iloc[0]) if len(best) else math.nan,
                      "n_ranked": int((~sub["rank"].isna()).sum())})
     return pd.DataFrame(rows)
+
+
+def wall_limit_variants(name, ctrl, entries, design):
+    """Split ``entries`` by the wall limit the controller ``name`` must be told.
+
+    Every controller is judged against the wall allowance of the scenario
+    (:func:`mimo_cmp.metrics.scenario_wall_allowance`: 0.5 psi, or what the schedule
+    itself asks for plus both zones' band). The controllers that take a wall limit
+    (the MPC family, :func:`~mimo_cmp.controllers.registry.supports_overrides`) are told
+    that limit: where a schedule asks for more than their ``dp_max``, a variant with
+    ``dp_max`` = the largest allowance over the three walls is designed (one number for
+    all walls: the formulation has a scalar ``dp_max``), so that no controller is asked
+    to refuse the set points of the scenario it is judged on.
+
+    Returns
+    -------
+    list of (Controller, list of SuiteScenario, str)
+        Controller, the entries it runs, and a note for their rows ('' for the default).
+    """
+    from mimo_cmp.controllers.registry import make, supports_overrides
+
+    dp_own = getattr(getattr(ctrl, "settings", None), "dp_max", None)
+    if not supports_overrides(name) or dp_own is None:
+        return [(ctrl, list(entries), "")]
+    groups = {}
+    for e in entries:
+        need = float(np.max(metrics.scenario_wall_allowance(e.scenario)))
+        key = None if need <= dp_own + 1e-9 else round(need, 9)
+        groups.setdefault(key, []).append(e)
+    out = []
+    for key, group in groups.items():
+        if key is None:
+            out.append((ctrl, group, ""))
+        else:
+            out.append((make(name, design, ctrl.dt, dp_max=key), group,
+                        f"wall limit dp_max = {kpa_to_psi(key):.3g} psi (the schedule asks for more than "
+                        f"{kpa_to_psi(dp_own):.3g} psi)"))
+    return out
 
 
 def compare(names, entries, *, truth=None, design=None, n_seeds=1, budget=None, bounds=None, log=None,
@@ -417,16 +468,19 @@ def compare(names, entries, *, truth=None, design=None, n_seeds=1, budget=None, 
     for k, name in enumerate(names, 1):
         allowed = budget.get(name)
         run_entries = [e for e in entries if allowed is None or e.name in allowed]
+        by_name = {}
         if name in controllers and run_entries:
             t = time.perf_counter()
-            r, tm, tr = run_controller(name, controllers[name], run_entries, truth, n_seeds=n_seeds)
+            for ctrl, group, note in wall_limit_variants(name, controllers[name], run_entries, design):
+                r, tm, tr = run_controller(name, ctrl, group, truth, n_seeds=n_seeds)
+                if note:
+                    for row in r:
+                        row["note"] = "; ".join(x for x in (note, row["note"]) if x)
+                by_name.update(zip([e.name for e in group], r))
+                timing += tm
+                traces.update({(name, s): p for s, p in tr.items()})
             if log is not None:
                 log(f"  {name}: {len(run_entries)} scenario(s) in {time.perf_counter() - t:.1f} s")
-            by_name = dict(zip([e.name for e in run_entries], r))
-            timing += tm
-            traces.update({(name, s): p for s, p in tr.items()})
-        else:
-            by_name = {}
         for e in entries:
             if e.name in by_name:
                 row = by_name[e.name]
@@ -626,6 +680,10 @@ def add_arguments(parser):
     parser.add_argument("--full", action="store_true",
                         help="every Table 1 set pressure, every controller on every scenario, 3 noise seeds, "
                              "1000 Monte Carlo plants")
+    parser.add_argument("--params", default=None, metavar="TOML",
+                        help="the true head (parameter TOML file, Plant.from_toml); default the calibrated "
+                             "default head. Controllers are designed on its design_head, the Monte Carlo is "
+                             "centred on it")
     parser.add_argument("--controllers", nargs="+", default=None, metavar="NAME",
                         help="registry names to compare (default: the whole registry)")
     parser.add_argument("--n-seeds", type=int, default=None, help="noise seeds per scenario (default 1, --full 3)")
@@ -639,7 +697,7 @@ def add_arguments(parser):
     parser.add_argument("--n-jobs", type=int, default=-1, help="joblib workers (bounds, Monte Carlo); default all")
 
 
-def _robustness(ctx, names, n_plants, n_jobs, design_plant):
+def _robustness(ctx, names, n_plants, n_jobs, design_plant, nominal=None):
     """The Monte Carlo of :mod:`mimo_cmp.robustness` (guarded: the module is written by another task)."""
     try:
         from mimo_cmp import robustness
@@ -651,7 +709,7 @@ def _robustness(ctx, names, n_plants, n_jobs, design_plant):
     t = time.perf_counter()
     try:
         df = robustness.run(list(names), None, n_plants, seed=ctx.seed, backend="joblib", n_jobs=n_jobs,
-                            design_plant=design_plant)
+                            design_plant=design_plant, nominal=nominal)
         summ = robustness.summary(df)
     except Exception as exc:
         msg = f"robustness failed: {type(exc).__name__}: {exc}"
@@ -660,7 +718,8 @@ def _robustness(ctx, names, n_plants, n_jobs, design_plant):
         return None
     attrs = {k: v for k, v in df.attrs.items() if k != "wall_time_s"}
     ctx.record(robustness={"controllers": list(names), "n_plants": n_plants, "seed": ctx.seed, "backend": "joblib",
-                           "design_plant": "design_head(Plant.default())", "attrs": attrs,
+                           "design_plant": "design_head(truth)",
+                           "nominal": "the truth (--params or Plant.default())", "attrs": attrs,
                            "wall_s_not_reproducible": round(time.perf_counter() - t, 1)})
     csv = ctx.out_dir / "robustness_runs.csv"
     df.to_csv(csv, index=False, float_format="%.10g")
@@ -680,7 +739,8 @@ def run(ctx, args):
 
     full = bool(getattr(args, "full", False))
     quick = ctx.quick and not full
-    truth = Plant.default()
+    params = getattr(args, "params", None)
+    truth = Plant.default() if params is None else Plant.from_toml(params)
     dh = design_head(truth)
     names = list(getattr(args, "controllers", None) or REGISTRY)
     unknown = [n for n in names if n not in REGISTRY]
@@ -710,7 +770,7 @@ def run(ctx, args):
         pool.shutdown()
         ctx.files.append("time_optimal_cache.json")
     attach_bounds(table, entries, bounds)
-    ctx.record(truth=truth.to_dict(), design_head_errors=DESIGN_HEAD_ERRORS, full=full, n_seeds=n_seeds,
+    ctx.record(params_file=None if params is None else str(params), truth=truth.to_dict(), design_head_errors=DESIGN_HEAD_ERRORS, full=full, n_seeds=n_seeds,
                scenarios=[e.to_dict() for e in entries], budget={k: list(v) for k, v in budget.items()},
                primary_metric=PRIMARY, bound_settings=BOUND_SETTINGS,
                time_optimal_bounds={k: {kk: vv for kk, vv in v.items() if kk not in ("wall_s", "cached")}
@@ -748,5 +808,5 @@ def run(ctx, args):
         if quick and not getattr(args, "robust_controllers", None):
             robust = [n for n in robust if n in names][:2]
         if robust:
-            robust_summary = _robustness(ctx, robust, n_plants, n_jobs, dh)
+            robust_summary = _robustness(ctx, robust, n_plants, n_jobs, dh, nominal=truth)
     ctx.write_text("results.md", report_markdown(ctx, table, summary, win, bt, robust_summary))

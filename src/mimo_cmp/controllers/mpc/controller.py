@@ -9,7 +9,8 @@ One step, per batch member ``b``:
    ``r_{k}..r_{k+N}`` (the recipe given by :meth:`MPC.set_preview`, else ``r``
    held over the horizon); an inadmissible set pressure is replaced by the
    closest admissible steady state and flagged (``status =
-   "reference_infeasible"``);
+   "reference_infeasible"``) if that moves it by more than
+   :data:`CLIP_TOL_KPA`;
 3. the QP vectors, one warm-started solve;
 4. the solution is checked (finite, inside the command limits and the rate
    limit); if the solve failed or the check fails, the **fallback**: the
@@ -28,6 +29,11 @@ import numpy as np
 import scipy.linalg
 
 from mimo_cmp.controllers.base import Controller, StepInfo
+from mimo_cmp.units import psi_to_kpa
+
+#: A target moved by more than this (kPa, the 0.02 psi accuracy band) from the set pressure
+#: flags ``status = "reference_infeasible"``; a smaller move is only a numerical clip.
+CLIP_TOL_KPA = psi_to_kpa(0.02)
 from mimo_cmp.controllers.mpc.backends import USABLE
 from mimo_cmp.controllers.mpc.formulation import (
     N_SLACK,
@@ -191,6 +197,10 @@ class MPC(Controller):
         self._held = self.qp.reduced(f.held_reference_map())
         self._Tu_r, self._Tu_d = f._T_r[nx:], f._T_d[nx:]
         self._r_key, self._r_ok, self._us_r = None, False, None
+        self._u_op_tiled = np.tile(f.u_op, f.N)  # for the plan check
+        self._K_y_op = self.kalman_gain @ f.y_op  # constant parts of the estimator's updates
+        self._Ba_u_op = self._Ba @ f.u_op
+        self._du_buf = np.empty(f.nU)
         self._members = []
         return self
 
@@ -330,19 +340,24 @@ class MPC(Controller):
         f = self.form
         nx = f.nx
         # 1. measurement update
-        xa = self._IKC @ m.xa + self.kalman_gain @ (y - f.y_op)
+        xa = self._IKC @ m.xa
+        xa += self.kalman_gain @ y
+        xa -= self._K_y_op
         x0, d = xa[:nx], xa[nx:]
         u_prev_dev = m.u_prev - f.u_op
         be = m.backend
         if self._preview is None and getattr(be, "_ready", False) and self._held_target_ok(r, d):
             # 2.-3. held, admissible reference: the vectors straight from phi
             clipped = False
-            g, lba, uba = self._held.vectors(np.concatenate([x0, d, u_prev_dev, self._r_dev]))
+            g, lba, uba = self._held.vectors(np.concatenate([xa, u_prev_dev, self._r_dev]))
             res = be.solve(g, lba, uba)
         else:
             # 2. targets over the preview
             refs = self._references(r)
             ys, xs, us, clipped = f.targets(refs, d)
+            # a target moved by less than the accuracy band is not an infeasible reference (e.g. 0 psi in a
+            # vented chamber, where the disturbance estimate asks for a command a hair below 0 V)
+            clipped = clipped and float(np.max(np.abs(ys - (refs - f.y_op)))) > CLIP_TOL_KPA
             theta = f.theta(x0, d, u_prev_dev, ys[1:], us[:-1], xs[-1])
             # 3. solve
             res = self._solve(m, theta, x0, d, us)
@@ -358,7 +373,7 @@ class MPC(Controller):
             u = np.minimum(np.maximum(plan[0], m.u_prev - du), m.u_prev + du)
             u = np.minimum(np.maximum(u, self.u_min), self.u_max)
             m.plan, m.plan_age = plan, 0
-            slack = float(np.max(z[-N_SLACK:]))
+            slack = float(z[-N_SLACK:].max())
             fallback = False
             if status == "ok" and clipped:
                 status = "reference_infeasible"
@@ -371,7 +386,10 @@ class MPC(Controller):
             self.counters["fallback"] += 1
         self.counters[status] += 1
         # 5. time update with the command applied
-        m.xa = self._Aa @ xa + self._Ba @ (u - f.u_op)
+        xn = self._Aa @ xa
+        xn += self._Ba @ u
+        xn -= self._Ba_u_op
+        m.xa = xn
         m.u_prev = u
         return u, status, fallback, slack, clipped, res.iterations, res.solve_time
 
@@ -408,13 +426,16 @@ class MPC(Controller):
         f = self.form
         if not np.isfinite(z).all():
             return None
-        U = z[:f.nU].reshape(f.N, N_U) + f.u_op
-        if U.min() < self.u_min - _CHECK_TOL or U.max() > self.u_max + _CHECK_TOL:
+        nU = f.nU
+        U = z[:nU] + self._u_op_tiled  # (4N,) absolute, flat
+        if not (U.min() >= self.u_min - _CHECK_TOL and U.max() <= self.u_max + _CHECK_TOL):
             return None
-        lim = self.settings.du_max + _CHECK_TOL
-        if np.abs(U[0] - u_prev).max() > lim or (f.N > 1 and np.abs(U[1:] - U[:-1]).max() > lim):
+        d = self._du_buf
+        np.subtract(U[:N_U], u_prev, out=d[:N_U])
+        np.subtract(U[N_U:], U[:-N_U], out=d[N_U:])
+        if not np.abs(d).max() <= self.settings.du_max + _CHECK_TOL:
             return None
-        return U
+        return U.reshape(f.N, N_U)
 
     def _valid(self, z, u_prev):
         """Whether ``z`` passes :meth:`_valid_plan`."""

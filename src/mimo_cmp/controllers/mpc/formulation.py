@@ -647,16 +647,21 @@ class AffineVectors:
         self.G = np.ascontiguousarray(G)
         self.L = np.where(np.isfinite(lba0)[:, None], L, 0.0)
         self.U = np.where(np.isfinite(uba0)[:, None], U, 0.0)
+        # the three maps stacked: one matrix-vector product per step instead of three
+        n, m = self.G.shape[0], self.L.shape[0]
+        self._M = np.ascontiguousarray(np.vstack([self.G, self.L, self.U]))
+        self._c = np.concatenate([g0, lba0, uba0])
+        self._split = (n, n + m)
 
     def vectors(self, p):
-        """``g`` (n,), ``lba``, ``uba`` (m,) for the parameter ``p`` (p,)."""
-        g = self.G @ p
-        g += self.g0
-        lba = self.L @ p
-        lba += self.lba0
-        uba = self.U @ p
-        uba += self.uba0
-        return g, lba, uba
+        """``g`` (n,), ``lba``, ``uba`` (m,) for the parameter ``p`` (p,).
+
+        The three are views of one fresh array (a new one on every call).
+        """
+        out = self._M @ p
+        out += self._c
+        i, j = self._split
+        return out[:i], out[i:j], out[j:]
 
     def reduced(self, M):
         """The same map for ``p = M q``: matrices ``G M``, ``L M``, ``U M``."""

@@ -52,21 +52,33 @@ _INF = 1e30
 class OSQPBackend(QPBackend):
     """The MPC QP (condensed or sparse form) solved by OSQP (``osqp`` Python package, 1.x).
 
-    Settings are OSQP's own plus ``shift_warm_start`` (bool): warm-start each
-    solve from the previous solution shifted by one sample (needs a form with
-    ``shift_indices``; otherwise the previous solution unshifted).
+    Settings are OSQP's own plus two warm-start switches of this backend (bool):
+
+    ``shift_warm_start``
+        warm-start each solve from the previous solution shifted by one
+        sample (needs a form with ``shift_indices``; otherwise the previous
+        solution unshifted); on a form with model equations the shifted
+        states are re-simulated from the new initial state;
+    ``lq_warm_start``
+        first try the *unconstrained candidate*: the minimiser with every
+        slack at zero and every other inequality and bound inactive (one
+        linear map of the QP vectors, :class:`_WarmStartMaps`). If it
+        satisfies every constraint it is the QP's optimum; OSQP is then
+        warm-started from it (primal and dual) and confirms it by its own
+        termination test, usually after one iteration. Otherwise the shifted
+        warm start is used.
     """
 
     name = "osqp"
     DEFAULTS = {
         "eps_abs": 5e-4,
-        "eps_rel": 5e-6,
+        "eps_rel": 0.0,
         "eps_prim_inf": 1e-6,
         "eps_dual_inf": 1e-6,
         "max_iter": 4000,
         "polishing": False,
         "warm_starting": True,
-        "check_termination": 1,
+        "check_termination": 3,
         "adaptive_rho": True,
         "adaptive_rho_interval": 100,
         "rho": 0.003,
@@ -77,6 +89,7 @@ class OSQPBackend(QPBackend):
         "time_limit": 1e10,
         "check_dualgap": False,
         "shift_warm_start": True,
+        "lq_warm_start": True,
     }
 
     def setup(self, form, g, lba, uba, z0=None):
@@ -93,21 +106,39 @@ class OSQPBackend(QPBackend):
         solver = osqp.OSQP()
         settings = dict(self.settings)
         shift = settings.pop("shift_warm_start")
+        lq = settings.pop("lq_warm_start")
         solver.setup(P=sp.triu(sp.csc_matrix(form.H), format="csc"), q=g, A=A, l=self._l, u=self._u, **settings)
         self._solver = solver
         self._rho = float(settings["rho"])
         self._reset_rho = bool(settings["adaptive_rho"])
         self._ext = solver._solver  # the compiled solver: update_data_vec, warm_start, solve, info, solution
+        # termination checked every iteration after the candidate (it is confirmed after one), every
+        # ``check_termination`` iterations otherwise
+        self._ct = int(settings["check_termination"])
+        self._ct_now = self._ct
+        pos = np.full(n, -1)  # OSQP row of each variable's bound (-1: none)
+        pos[bounded] = np.arange(nb)
+        maps = _WarmStartMaps.of(form) if (lq or shift) else None
+        self._maps = maps if maps is not None and maps.ok else None
+        self._lq = bool(lq) and self._maps is not None
+        if self._lq:
+            mp = self._maps
+            # OSQP rows of the candidate's multipliers: the equality rows, and the slacks' bounds
+            self._y_eq_rows = nb + mp.eq_rows
+            self._y_slack_rows = pos[mp.slack]
+            self._y_slack_g = mp.slack
+            self._y = np.zeros(A.shape[0])
+            self._x = np.zeros(n)
         self._shift = None
         if shift and hasattr(form, "shift_indices"):
             zi, ri = form.shift_indices()
             # rows of the bounds follow their variables: row k is variable bounded[k]
-            pos = np.full(n, -1)
-            pos[bounded] = np.arange(nb)
             bi = pos[zi[bounded]]
             if np.all(bi >= 0):
                 self._shift = (zi, np.concatenate([bi, nb + ri]))
+        self._resim = shift and self._maps is not None and self._maps.resim is not None
         self._can_shift = False
+        self.last_warm_start = "setup"
         if z0 is not None:  # a first guess (the controller passes the steady-state plan)
             # duals of that guess: only the slacks' bounds s >= 0 are active, with multiplier -g_s
             y0 = np.zeros(A.shape[0])
@@ -121,10 +152,20 @@ class OSQPBackend(QPBackend):
         nb = self._nb
         np.maximum(lba, -_INF, out=self._l[nb:])
         np.minimum(uba, _INF, out=self._u[nb:])
-        if self._can_shift:
+        how = "previous"
+        if self._lq and self._candidate(g, lba, uba):
+            ext.warm_start(self._x, self._y)
+            how = "lq"
+        elif self._can_shift:
             zi, yi = self._shift
             sol = ext.solution
-            ext.warm_start(sol.x[zi], sol.y[yi])
+            x = sol.x[zi]
+            if self._resim:
+                self._maps.resimulate(x, lba)
+            ext.warm_start(x, sol.y[yi])
+            how = "shift"
+        self.last_warm_start = how
+        self._set_check(1 if how == "lq" else self._ct)
         ext.update_data_vec(q=g, l=self._l, u=self._u)
         ext.solve()
         info = ext.info
@@ -138,3 +179,152 @@ class OSQPBackend(QPBackend):
         self._can_shift = usable and self._shift is not None
         z = ext.solution.x if usable else None  # a fresh array on every access
         return SolveResult(z, status, int(info.iter), dt, native)
+
+    def _set_check(self, ct):
+        """Termination test every ``ct`` iterations (OSQP's settings updated only when it changes)."""
+        if ct != self._ct_now and self._ct > 0:
+            st = self._solver.settings
+            st.check_termination = ct
+            self._ext.update_settings(st)
+            self._ct_now = ct
+
+    def _candidate(self, g, lba, uba):
+        """Put the unconstrained candidate into ``self._x``, ``self._y``; whether it is feasible."""
+        mp = self._maps
+        xf, lam = mp.candidate(g, lba)
+        if not mp.feasible(xf, lba, uba):
+            return False
+        self._x[mp.free] = xf
+        y = self._y
+        y[self._y_eq_rows] = lam
+        y[self._y_slack_rows] = -g[self._y_slack_g]
+        return True
+
+
+class _WarmStartMaps:
+    """Linear maps of the QP vectors that give OSQP's warm starts (computed once per form).
+
+    The variables split into the horizon-wide slacks ``S`` (lower bound 0, no
+    upper bound, positive constant linear cost: the exact penalty) and the
+    rest ``F``; the rows into equalities ``E`` (``lba = uba`` for every
+    parameter: the model equations of the sparse form; none in the
+    condensed form) and inequalities ``I``.
+
+    *Candidate*: with ``s = 0`` and every row of ``I`` and every bound of
+    ``F`` inactive the KKT conditions are linear::
+
+        [H_FF  A_EF'] [z_F]   [-g_F ]
+        [A_EF    0  ] [lam] = [ b_E ]
+
+    so ``[z_F; lam]`` is one dense matrix (the inverse, restricted to the
+    entries of ``g_F`` and ``b_E`` that can be nonzero) times the vector. If
+    ``z`` satisfies the bounds of ``F`` and the rows ``I``, it is the optimum
+    (the slacks' multipliers ``g_S > 0`` have the right sign), with
+    multipliers ``lam`` on ``E``, ``-g_S`` on ``s >= 0`` and 0 elsewhere.
+
+    *Re-simulation* (forms with model equations: ``rows["model"]`` and
+    states ``X = z[nU : nU + nX]``): the states of a shifted plan are
+    recomputed from the equalities, ``X = A_EX^-1 (b_E - A_EU U)``, so the
+    warm start satisfies the model exactly from the new initial state.
+    """
+
+    def __init__(self, form):
+        n = form.n
+        self.ok = False
+        self.resim = None
+        g0 = np.asarray(form.g0)
+        G = getattr(form, "G", None)
+        g_dep = np.any(G != 0, axis=1) if G is not None else np.ones(n, bool)
+        slack = (form.lbx == 0) & ~np.isfinite(form.ubx) & (g0 > 0) & ~g_dep
+        self.slack = np.flatnonzero(slack)
+        self.free = np.flatnonzero(~slack)
+        Ac = np.asarray(form.Acon)
+        rows = getattr(form, "rows", {})
+        eq = rows.get("model")
+        self.eq_rows = np.arange(eq.start, eq.stop) if eq is not None else np.zeros(0, int)
+        is_eq = np.zeros(form.m, bool)
+        is_eq[self.eq_rows] = True
+        self.ineq_rows = np.flatnonzero(~is_eq)
+        F, E = self.free, self.eq_rows
+        if E.size and np.any(Ac[np.ix_(E, self.slack)] != 0):
+            return  # equalities that involve the slacks: no candidate
+        nF, nE = F.size, E.size
+        K = np.zeros((nF + nE, nF + nE))
+        K[:nF, :nF] = form.H[np.ix_(F, F)]
+        K[nF:, :nF] = Ac[np.ix_(E, F)]
+        K[:nF, nF:] = Ac[np.ix_(E, F)].T
+        if np.linalg.cond(K) > 1e12:
+            return
+        Ki = np.linalg.inv(K)
+        # entries of g_F and b_E that can be nonzero (the others are structurally 0 for every parameter)
+        self.g_live = F[g_dep[F] | (g0[F] != 0)]
+        Lm, lba0 = getattr(form, "Lm", None), getattr(form, "lba0", None)
+        if E.size and Lm is not None:
+            self.b_live = E[np.any(Lm[E] != 0, axis=1) | (lba0[E] != 0)]
+        else:
+            self.b_live = E
+        cols = np.concatenate([np.searchsorted(F, self.g_live), nF + np.searchsorted(E, self.b_live)])
+        self._K = np.ascontiguousarray(Ki[:, cols])
+        self._sign = np.concatenate([-np.ones(self.g_live.size), np.ones(self.b_live.size)])
+        self._v = np.empty(cols.size)
+        self._ng = self.g_live.size
+        self.nF = nF
+        # feasibility: bounds of F, and the inequality rows (on F only: s = 0)
+        fb = np.isfinite(form.lbx[F]) | np.isfinite(form.ubx[F])
+        self._fb = np.flatnonzero(fb)
+        self._fb_lo, self._fb_hi = form.lbx[F][fb], form.ubx[F][fb]
+        self._Ain = sp.csr_matrix(Ac[np.ix_(self.ineq_rows, F)])
+        nr = self._fb.size + self.ineq_rows.size
+        self._r, self._lo, self._hi = np.empty(nr), np.empty(nr), np.empty(nr)
+        self._lo[:self._fb.size], self._hi[:self._fb.size] = self._fb_lo, self._fb_hi
+        self.ok = True
+        if E.size and hasattr(form, "nU"):
+            nU, nX = form.nU, E.size
+            X = np.arange(nU, nU + nX)
+            AX, AU = Ac[np.ix_(E, X)], Ac[np.ix_(E, np.arange(nU))]
+            if np.all(np.isin(X, F)) and np.linalg.cond(AX) < 1e12:
+                AXi = np.linalg.inv(AX)
+                # X = AXi b_E(live) - AXi AU U
+                self.resim = (slice(nU, nU + nX), nU, self.b_live,
+                              np.ascontiguousarray(np.hstack([AXi[:, np.searchsorted(E, self.b_live)], -AXi @ AU])))
+                self._rv = np.empty(self.b_live.size + nU)
+
+    @classmethod
+    def of(cls, form):
+        """The maps of ``form``, computed on first use and cached on the form (shared by batch members)."""
+        maps = form.__dict__.get("_osqp_warm_start_maps")
+        if maps is None:
+            maps = cls(form)
+            form.__dict__["_osqp_warm_start_maps"] = maps
+        return maps
+
+    def candidate(self, g, lba):
+        """``z_F`` (nF,) and the equality multipliers (nE,) of the unconstrained candidate."""
+        v = self._v
+        ng = self._ng
+        np.take(g, self.g_live, out=v[:ng])
+        np.negative(v[:ng], out=v[:ng])
+        np.take(lba, self.b_live, out=v[ng:])
+        out = self._K @ v
+        return out[:self.nF], out[self.nF:]
+
+    def feasible(self, xf, lba, uba):
+        """Whether ``z`` (``z_F = xf``, ``s = 0``) satisfies every bound and inequality row."""
+        r, lo, hi = self._r, self._lo, self._hi
+        nfb = self._fb.size
+        np.take(xf, self._fb, out=r[:nfb])
+        r[nfb:] = self._Ain @ xf
+        ri = self.ineq_rows
+        np.take(lba, ri, out=lo[nfb:])
+        np.take(uba, ri, out=hi[nfb:])
+        # a NaN bound or value counts as infeasible
+        return not bool(np.any(np.less(r, lo)) or np.any(np.greater(r, hi)) or np.isnan(r).any())
+
+    def resimulate(self, x, lba):
+        """Replace the states of ``x`` (n,) in place by the model's response to its commands from ``lba``."""
+        sX, nU, b_live, M = self.resim
+        v = self._rv
+        nb = b_live.size
+        np.take(lba, b_live, out=v[:nb])
+        v[nb:] = x[:nU]
+        x[sX] = M @ v
