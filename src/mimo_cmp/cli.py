@@ -26,14 +26,25 @@ from mimo_cmp import __version__
 PROG = "mimo-cmp"
 
 
-def _nonnegative_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
-    return v
+def int_at_least(lo: int, what: str):
+    """An argparse ``type`` for integers ``>= lo`` (``what`` names them in the error, e.g. "positive")."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {what} integer, got {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"expected a {what} integer, got {v}")
+        return v
+
+    parse.__name__ = f"{what.replace('-', '_')}_int"
+    return parse
+
+
+_nonnegative_int = int_at_least(0, "non-negative")
+#: argparse ``type``: an integer >= 1
+positive_int = int_at_least(1, "positive")
 
 
 def _add_common_options(parser: argparse.ArgumentParser) -> None:

@@ -686,8 +686,11 @@ def add_arguments(parser):
                              "centred on it")
     parser.add_argument("--controllers", nargs="+", default=None, metavar="NAME",
                         help="registry names to compare (default: the whole registry)")
-    parser.add_argument("--n-seeds", type=int, default=None, help="noise seeds per scenario (default 1, --full 3)")
-    parser.add_argument("--n-plants", type=int, default=None,
+    from mimo_cmp.cli import positive_int
+
+    parser.add_argument("--n-seeds", type=positive_int, default=None,
+                        help="noise seeds per scenario (default 1, --full 3)")
+    parser.add_argument("--n-plants", type=positive_int, default=None,
                         help="Monte Carlo plants (default 200, --full 1000, --quick 8)")
     parser.add_argument("--robust-controllers", nargs="+", default=None, metavar="NAME",
                         help=f"controllers of the Monte Carlo (default {' '.join(ROBUST_DEFAULT)})")

@@ -64,6 +64,49 @@ def speed_scenario(duration=4.0, seed=0) -> Scenario:
     return Scenario(duration, [0.0, duration / 2], sp, p0=np.zeros(4), seed=seed, name="mpc_speed")
 
 
+def parse_backend_spec(spec):
+    """Backend name, QP form and solver settings of a speed-table entry.
+
+    Parameters
+    ----------
+    spec : str
+        ``NAME[/FORM][@KEY=VALUE,...]``: a backend of
+        :func:`~mimo_cmp.controllers.mpc.controller.make_backend`, optionally
+        the QP form (``condensed`` or ``sparse``) and settings over the
+        backend's defaults (values: ``true``/``false``, numbers, else strings),
+        e.g. ``"osqp@lq_warm_start=false"``.
+
+    Returns
+    -------
+    name : str
+    form : {"condensed", "sparse"} or None
+        ``None``: the backend's default form.
+    settings : dict
+    """
+    head, _, tail = str(spec).partition("@")
+    name, form = head, None
+    if head.endswith("/condensed") or head.endswith("/sparse"):
+        name, form = head.rsplit("/", 1)
+    settings = {}
+    for item in filter(None, tail.split(",")):
+        key, eq, val = item.partition("=")
+        if not eq or not key:
+            raise ValueError(f"backend spec {spec!r}: settings must be KEY=VALUE, got {item!r}")
+        low = val.strip().lower()
+        if low in ("true", "false"):
+            v = low == "true"
+        else:
+            try:
+                v = int(val)
+            except ValueError:
+                try:
+                    v = float(val)
+                except ValueError:
+                    v = val
+        settings[key.strip()] = v
+    return name, form, settings
+
+
 class _Recorder(Controller):
     """Delegates to a controller and keeps ``info.solve_time`` and statuses of every step."""
 
@@ -113,11 +156,10 @@ def speed_table(plant, *, horizons=HORIZONS, backends=BACKENDS, duration=4.0, nm
                     from mimo_cmp.controllers.mpc.dompc_baseline import DoMPCBaseline
 
                     ctrl = DoMPCBaseline(horizon=N, dp_max=DP_MAX_KPA).design(model)
-                elif be.endswith("/condensed") or be.endswith("/sparse"):  # e.g. "osqp/condensed"
-                    name, form = be.rsplit("/", 1)
-                    ctrl = MPC(backend=name, qp_form=form, horizon=N, dp_max=DP_MAX_KPA).design(model)
-                else:
-                    ctrl = MPC(backend=be, horizon=N, dp_max=DP_MAX_KPA).design(model)
+                else:  # e.g. "osqp", "osqp/condensed", "osqp@lq_warm_start=false,rho=0.01"
+                    name, form, st = parse_backend_spec(be)
+                    ctrl = MPC(backend=name, qp_form=form, solver_settings=st, horizon=N,
+                               dp_max=DP_MAX_KPA).design(model)
             except (ImportError, ValueError) as exc:  # optional solvers that are not installed
                 log(f"  skip {be}: {exc}")
                 continue
@@ -262,7 +304,8 @@ def agreement_table(plant, *, horizon=20):
 def add_arguments(parser):
     parser.add_argument("--horizons", type=int, nargs="+", default=None, help="horizons N (default 10 20 50)")
     parser.add_argument("--backends", nargs="+", default=None,
-                        help=f"backends (default {' '.join(BACKENDS)}); NAME/condensed or NAME/sparse forces the QP form")
+                        help=f"backends (default {' '.join(BACKENDS)}); NAME/condensed or NAME/sparse forces the QP form, "
+                             "NAME@KEY=VALUE,... overrides solver settings (e.g. osqp@lq_warm_start=false)")
     parser.add_argument("--speed-only", action="store_true", help="only the speed table")
     parser.add_argument("--design-model", choices=("linearised", "paper"), default="linearised",
                         help="design model of the speed table (default: the 15-state linearised head)")

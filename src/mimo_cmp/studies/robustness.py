@@ -39,15 +39,9 @@ QUICK_NAMES = ("pi_paper_t2", "lqi")
 
 
 def _positive_int(text):
-    import argparse
+    from mimo_cmp.cli import positive_int
 
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
+    return positive_int(text)
 
 
 def add_arguments(parser):

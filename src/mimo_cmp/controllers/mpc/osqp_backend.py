@@ -302,9 +302,9 @@ class _WarmStartMaps:
         """``z_F`` (nF,) and the equality multipliers (nE,) of the unconstrained candidate."""
         v = self._v
         ng = self._ng
-        np.take(g, self.g_live, out=v[:ng])
+        g.take(self.g_live, out=v[:ng])
         np.negative(v[:ng], out=v[:ng])
-        np.take(lba, self.b_live, out=v[ng:])
+        lba.take(self.b_live, out=v[ng:])
         out = self._K @ v
         return out[:self.nF], out[self.nF:]
 
@@ -312,19 +312,19 @@ class _WarmStartMaps:
         """Whether ``z`` (``z_F = xf``, ``s = 0``) satisfies every bound and inequality row."""
         r, lo, hi = self._r, self._lo, self._hi
         nfb = self._fb.size
-        np.take(xf, self._fb, out=r[:nfb])
+        xf.take(self._fb, out=r[:nfb])
         r[nfb:] = self._Ain @ xf
         ri = self.ineq_rows
-        np.take(lba, ri, out=lo[nfb:])
-        np.take(uba, ri, out=hi[nfb:])
-        # a NaN bound or value counts as infeasible
-        return not bool(np.any(np.less(r, lo)) or np.any(np.greater(r, hi)) or np.isnan(r).any())
+        lba.take(ri, out=lo[nfb:])
+        uba.take(ri, out=hi[nfb:])
+        # feasible: lo <= r <= hi everywhere (a NaN anywhere makes a comparison false: infeasible)
+        return bool(np.greater_equal(r, lo).all() and np.less_equal(r, hi).all())
 
     def resimulate(self, x, lba):
         """Replace the states of ``x`` (n,) in place by the model's response to its commands from ``lba``."""
         sX, nU, b_live, M = self.resim
         v = self._rv
         nb = b_live.size
-        np.take(lba, b_live, out=v[:nb])
+        lba.take(b_live, out=v[:nb])
         v[nb:] = x[:nU]
         x[sX] = M @ v
