@@ -261,6 +261,9 @@ def test_a_users_own_head_is_the_truth_with_params(tmp_path):
 
 @pytest.mark.parametrize("flag", ["--n-plants", "--n-seeds"])
 def test_study_rejects_counts_below_one(flag, tmp_path, capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(["run", "comparison", flag, "0", "--out", str(tmp_path)])
-    assert exc.value.code != 0 and "positive integer" in capsys.readouterr().err
+    try:
+        code = main(["run", "comparison", flag, "0", "--out", str(tmp_path)])
+    except SystemExit as exc:
+        code = exc.code
+    assert code != 0 and "positive integer" in capsys.readouterr().err
+    assert not (tmp_path / "comparison").exists()

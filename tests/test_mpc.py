@@ -363,3 +363,88 @@ def test_fast_osqp_defaults_agree_with_daqp(model_name, lin_model):
             res = be.solve(gs, ls, us_)
             assert res.status == "ok", (name, res.native_status)
             assert np.max(np.abs(res.z[:4] - u_ref)) < 1e-3, (name, res.z[:4], u_ref)
+
+
+# --- OSQP warm starts (issue 5): the unconstrained candidate and the re-simulated shift ------------------
+def _case(form, name):
+    return dict(agreement_cases(form))[name]
+
+
+@pytest.mark.parametrize("form_name", ["condensed", "sparse"])
+def test_osqp_candidate_is_the_optimum_when_feasible_and_confirmed_in_one_iteration(form_name, lin_model):
+    """No constraint active ("hold", "small step"): the candidate is DAQP's optimum, OSQP takes it and stops
+    after one iteration, even with a termination test every 5 iterations otherwise. A case with active
+    limits ("rate limited", "p_max active") is rejected and solved from the ordinary warm start."""
+    pytest.importorskip("daqp")
+    from mimo_cmp.controllers.mpc.osqp_backend import _WarmStartMaps
+
+    form = MPCFormulation(lin_model, MPCSettings(horizon=20), dt=0.01, u_min=0.0, u_max=10.0)
+    qp = SparseForm(form) if form_name == "sparse" else form
+    maps = _WarmStartMaps.of(qp)
+    assert maps.ok and _WarmStartMaps.of(qp) is maps  # cached on the form
+    for name, free in (("hold", True), ("small step", True), ("rate limited", False),
+                       ("p_max active (infeasible ref)", False)):
+        theta = _case(form, name)
+        g, lba, uba = form.vectors(theta)
+        ref = make_backend("daqp", {})
+        ref.setup(form, g, lba, uba)
+        u_ref = ref.solve(g, lba, uba).z[:4]
+        gq, lq, uq = qp.vectors(theta)
+        xf, lam = maps.candidate(gq, lq)
+        assert maps.feasible(xf, lq, uq) == free, name
+        if free:
+            np.testing.assert_allclose(xf[:4], u_ref, atol=1e-8)
+        be = make_backend("osqp", {"check_termination": 5})
+        be.setup(qp, gq, lq, uq)
+        res = be.solve(gq, lq, uq)
+        assert res.status == "ok", (name, res.native_status)
+        assert be.last_warm_start == ("lq" if free else "setup"), name
+        if free:
+            assert res.iterations == 1, name
+        assert np.max(np.abs(res.z[:4] - u_ref)) < 1e-3, name
+    # a NaN in the vectors is never feasible
+    g, lba, uba = qp.vectors(_case(form, "hold"))
+    xf, _ = maps.candidate(g, lba)
+    xf[0] = np.nan
+    assert not maps.feasible(xf, lba, uba)
+
+
+def test_osqp_resimulated_shift_satisfies_the_model(lin_model):
+    """The shifted warm start's states are the model's response to the shifted commands from the new x0."""
+    from mimo_cmp.controllers.mpc.osqp_backend import _WarmStartMaps
+
+    form = MPCFormulation(lin_model, MPCSettings(horizon=8), dt=0.01, u_min=0.0, u_max=10.0)
+    qp = SparseForm(form)
+    maps = _WarmStartMaps.of(qp)
+    assert maps.resim is not None
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=qp.n)
+    theta = form.theta(rng.normal(size=form.nx), rng.normal(size=4), rng.normal(size=4), np.zeros((8, 4)),
+                       np.zeros((8, 4)), np.zeros(form.nx))
+    _, lba, _ = qp.vectors(theta)
+    u_before, s_before = x[:qp.nU].copy(), x[-10:].copy()
+    maps.resimulate(x, lba)
+    rows = qp.rows["model"]
+    np.testing.assert_allclose((qp.Acon @ x)[rows], lba[rows], atol=1e-10)
+    np.testing.assert_array_equal(x[:qp.nU], u_before)
+    np.testing.assert_array_equal(x[-10:], s_before)
+
+
+def test_osqp_warm_start_options_give_the_same_closed_loop(default_plant, lin_model):
+    """With or without the candidate, OSQP applies the same commands (to its tolerance) and never falls back."""
+    sc = Scenario.step_psi(before_psi=[0.0] * 4, after_psi=[1.0, 1.4, 1.8, 1.8], duration=0.4, seed=2)
+    runs = {}
+    for lq in (True, False):
+        c = MPC(backend="osqp", solver_settings={"lq_warm_start": lq}, dp_max=bench.DP_MAX_KPA).design(lin_model)
+        runs[lq] = simulate(default_plant, c, sc)
+        assert not runs[lq].fallback.any()
+        assert c.hyperparameters()["solver_settings"]["lq_warm_start"] is lq
+    assert np.max(np.abs(runs[True].u - runs[False].u)) < 5e-3
+
+
+def test_backend_spec_parsing():
+    assert bench.parse_backend_spec("osqp") == ("osqp", None, {})
+    assert bench.parse_backend_spec("osqp/condensed@lq_warm_start=false,rho=0.01,max_iter=50") == (
+        "osqp", "condensed", {"lq_warm_start": False, "rho": 0.01, "max_iter": 50})
+    with pytest.raises(ValueError):
+        bench.parse_backend_spec("osqp@rho")
