@@ -398,7 +398,7 @@ def test_osqp_candidate_is_the_optimum_when_feasible_and_confirmed_in_one_iterat
         be.setup(qp, gq, lq, uq)
         res = be.solve(gq, lq, uq)
         assert res.status == "ok", (name, res.native_status)
-        assert be.last_warm_start == ("lq" if free else "setup"), name
+        assert be.last_warm_start == ("lq" if free else "previous"), name
         if free:
             assert res.iterations == 1, name
         assert np.max(np.abs(res.z[:4] - u_ref)) < 1e-3, name
@@ -448,3 +448,20 @@ def test_backend_spec_parsing():
         "osqp", "condensed", {"lq_warm_start": False, "rho": 0.01, "max_iter": 50})
     with pytest.raises(ValueError):
         bench.parse_backend_spec("osqp@rho")
+
+
+def test_osqp_without_a_candidate_when_the_equality_qp_is_singular():
+    """Weights that leave a free direction (only zone 1 weighted, no command weights): no candidate,
+    OSQP still solves from its ordinary warm start."""
+    from mimo_cmp.controllers.mpc.osqp_backend import _WarmStartMaps
+
+    form = MPCFormulation(paper_model(), MPCSettings(horizon=5, q_y=(1, 0, 0, 0), r_u=0.0, r_du=0.0), dt=0.01,
+                          u_min=0.0, u_max=10.0)
+    for qp in (form, SparseForm(form)):
+        assert not _WarmStartMaps.of(qp).ok
+        theta = _case(form, "small step")
+        g, lba, uba = qp.vectors(theta)
+        be = make_backend("osqp", {})
+        be.setup(qp, g, lba, uba)
+        res = be.solve(g, lba, uba)
+        assert res.status in ("ok", "inaccurate") and be.last_warm_start == "previous"

@@ -193,6 +193,86 @@ def speed_table(plant, *, horizons=HORIZONS, backends=BACKENDS, duration=4.0, nm
     return df, settings
 
 
+#: OSQP settings of :func:`osqp_cost_table` (over the backend's defaults): what each row isolates
+OSQP_COST_CASES = (
+    ("defaults", {}),
+    ("no candidate (plain ADMM, shifted warm start)", {"lq_warm_start": False}),
+    ("no candidate, test every iteration", {"lq_warm_start": False, "check_termination": 1}),
+    ("no candidate, no shift, test every iteration",
+     {"lq_warm_start": False, "shift_warm_start": False, "check_termination": 1}),
+    ("1 iteration, no termination test", {"lq_warm_start": False, "max_iter": 1, "check_termination": 0}),
+    ("21 iterations, no termination test", {"lq_warm_start": False, "max_iter": 21, "check_termination": 0}),
+    ("21 iterations, test every iteration",
+     {"lq_warm_start": False, "max_iter": 21, "check_termination": 1, "eps_abs": 1e-12}),
+)
+
+
+def osqp_cost_table(plant, *, horizon=20, duration=4.0, seed=0):
+    """Where OSQP's time goes: the speed scenario's QPs replayed through OSQP with other settings.
+
+    The QP vectors of every step are recorded from one closed-loop run with
+    the default OSQP controller (sparse form), then each setting of
+    :data:`OSQP_COST_CASES` solves the same sequence, warm-started as in the
+    controller. The rows with a fixed iteration count give the cost of one
+    solve call (``1 iteration``) and of one ADMM iteration with and without
+    the termination test (difference of 21 and 1 iterations, divided by 20).
+
+    Returns
+    -------
+    DataFrame
+        One row per case: median and p99 of the solve time (us), median and
+        largest iteration count, and ``us_per_iteration`` (fixed-count rows).
+    """
+    import pandas as pd
+
+    from mimo_cmp.controllers.mpc import make_backend
+
+    model = design_model_linearised(plant)
+    ctrl = MPC(backend="osqp", horizon=horizon, dp_max=DP_MAX_KPA).design(model)
+    qps = []
+
+    class _Tap:  # records the vectors the controller passes to its backend
+        def __init__(self, inner):
+            self.inner = inner
+            self._ready = False
+
+        def setup(self, form, g, lba, uba, z0=None):
+            self.z0 = z0
+            self.inner.setup(form, g, lba, uba, z0)
+
+        def solve(self, g, lba, uba):
+            qps.append((g.copy(), lba.copy(), uba.copy()))
+            return self.inner.solve(g, lba, uba)
+
+    orig_init = ctrl._init_member
+
+    def init_member(b, y):
+        m = orig_init(b, y)
+        m.backend = _Tap(m.backend)
+        return m
+
+    ctrl._init_member = init_member
+    simulate(plant, ctrl, speed_scenario(duration, seed))
+    z0 = ctrl._members[0].backend.z0
+    rows, fixed = [], {}
+    for name, st in OSQP_COST_CASES:
+        be = make_backend("osqp", st)
+        be.setup(ctrl.qp, *qps[0], z0)
+        res = [be.solve(*v) for v in qps]
+        t = np.array([r.solve_time for r in res[1:]]) * 1e6
+        it = np.array([r.iterations for r in res[1:]])
+        rows.append({"case": name, "solve_median_us": np.median(t), "solve_p99_us": np.percentile(t, 99),
+                     "iter_median": float(np.median(it)), "iter_max": int(it.max()),
+                     "n_not_ok": int(sum(r.status != "ok" for r in res[1:]))})
+        fixed[name] = np.median(t)
+    one = fixed["1 iteration, no termination test"]
+    per = {"21 iterations, no termination test": (fixed["21 iterations, no termination test"] - one) / 20,
+           "21 iterations, test every iteration": (fixed["21 iterations, test every iteration"] - one) / 20}
+    for r in rows:
+        r["us_per_iteration"] = per.get(r["case"], np.nan)
+    return pd.DataFrame(rows)
+
+
 def dp_table(plant, *, seed=0):
     """Largest wall differential pressure, PI vs MPC, on :func:`dp_scenario`."""
     import pandas as pd
@@ -307,6 +387,8 @@ def add_arguments(parser):
                         help=f"backends (default {' '.join(BACKENDS)}); NAME/condensed or NAME/sparse forces the QP form, "
                              "NAME@KEY=VALUE,... overrides solver settings (e.g. osqp@lq_warm_start=false)")
     parser.add_argument("--speed-only", action="store_true", help="only the speed table")
+    parser.add_argument("--osqp-costs", action="store_true",
+                        help="also the OSQP cost breakdown (replay of the speed scenario's QPs, N = first horizon)")
     parser.add_argument("--design-model", choices=("linearised", "paper"), default="linearised",
                         help="design model of the speed table (default: the 15-state linearised head)")
 
@@ -324,6 +406,10 @@ def run(ctx, args):
                mpc_hyperparameters=MPC(dp_max=DP_MAX_KPA).hyperparameters())
     ctx.write_table("mpc_speed", df, title=f"MPC per-step solve time (us), design model: "
                     f"{getattr(args, 'design_model', 'linearised')}")
+    if getattr(args, "osqp_costs", False):
+        ctx.write_table("mpc_osqp_costs", osqp_cost_table(plant, horizon=horizons[0], duration=duration, seed=ctx.seed),
+                        title=f"OSQP: solve time and iterations on the speed scenario's QPs, N = {horizons[0]} "
+                              "(replay, sparse form)")
     if getattr(args, "speed_only", False):
         return
     ctx.write_table("mpc_agreement", agreement_table(plant), floatfmt="{:.2e}",

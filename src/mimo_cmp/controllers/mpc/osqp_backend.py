@@ -2,33 +2,39 @@
 
 The QP's simple bounds are stacked on top of its general constraints (OSQP
 has only ``l <= A z <= u``). Settings are explicit and recorded
-(:attr:`OSQPBackend.settings`). The defaults were chosen on a replay of the
-speed scenario's 400 QPs (15-state linearised head, N = 20, sparse form)
-and on the closed loop at an active pressure limit (``docs/mpc.md`` has the
-numbers):
+(:attr:`OSQPBackend.settings`). The defaults were chosen on the closed loop
+of the speed scenario (15-state linearised head, N = 20, sparse form, 400
+steps) and on the agreement cases from a cold start (``docs/mpc.md`` has
+the numbers and the commands):
 
-* ``rho = 0.003``, the best value of a sweep (0.001 .. 1). Adaptive rho is on
-  but only after 100 iterations (``adaptive_rho_interval``), and a solve
-  that adapted rho puts it back to 0.003 for the next one: the usual solve
-  (15-25 iterations) never refactorises, and a hard one (an active limit
-  with a degenerate target) still converges (with rho fixed it hit
-  ``max_iter`` there). The old default (adaptive from 0.01 every 25
-  iterations) drifted rho and needed 30 median / 80 worst iterations;
-* ``eps_abs = 5e-4`` with ``eps_rel = 5e-6``: the relative tolerance
-  multiplies ``|q|``, which the exact-penalty weight (1e3 per kPa of slack)
-  dominates, so the old ``eps_rel = 1e-4`` allowed first-move errors of 7e-3 V
-  against DAQP; now at most 5e-4 V on the replay (and below 1e-3 V on every
-  agreement case from a cold start, ``test_fast_osqp_defaults_agree_with_daqp``),
-  for one more iteration than ``1e-3 / 1e-5`` (which left 1.02e-3 V on a
-  rate-limited case). 5e-4 kPa is 1/30 of the sensor's noise;
-* ``check_dualgap = False`` (OSQP 1.x also tests the duality gap by
-  default; the primal and dual residuals are the classical criterion and
-  enough here): 4 fewer median iterations (15 instead of 19 at 1e-3);
-* termination checked every iteration, polishing off;
-* a **shifted warm start** of primal and dual: the previous solution moved
-  one sample earlier (:meth:`~mimo_cmp.controllers.mpc.formulation.MPCFormulation.shift_indices`),
-  the last stage repeated; used after a solved step only
-  (``shift_warm_start``): 2 fewer median iterations, and a smaller error.
+* the **unconstrained candidate** (``lq_warm_start``, :class:`_WarmStartMaps`):
+  the minimiser with the slacks at zero and every other limit inactive is
+  one linear map of the QP vectors (about 15 us), and checking it against
+  every bound and row costs about 8 us. On 96 % of the scenario's steps no
+  limit is active, the candidate is the optimum, and OSQP, warm-started
+  from it (primal and dual), confirms it by its own termination test after
+  one iteration (the test is then made every iteration). The solution
+  returned is always OSQP's;
+* a **shifted warm start** otherwise (``shift_warm_start``): the previous
+  solution moved one sample earlier
+  (:meth:`~mimo_cmp.controllers.mpc.formulation.SparseForm.shift_indices`),
+  the last stage repeated, and in the sparse form the predicted states
+  re-simulated from the new initial state (the model rows then hold
+  exactly: 12 instead of 16 median iterations on a replay);
+* ``check_termination = 3`` on those solves: a termination test costs
+  about as much as 2/3 of an ADMM iteration here (residuals and
+  infeasibility tests are sparse products with the 670-row matrix); every
+  3rd iteration lowers the p99 from about 1.4 to 1.1 ms;
+* ``rho = 0.003``, the best of a sweep (0.001 .. 0.1); 0.001 needs fewer
+  iterations on easy steps but up to 88 on hard ones. Adaptive rho only
+  after 100 iterations, and a solve that adapted rho puts it back for the
+  next one (no refactorisation in the usual solve);
+* ``eps_abs = 5e-4``, ``eps_rel = 0``: the relative tolerance multiplies
+  ``|q|``, which the exact-penalty weight (1e3 per kPa of slack) dominates,
+  so any ``eps_rel`` mostly loosens the dual tolerance by ``1e3 eps_rel``:
+  with 5e-6 a cold start left 1.5e-3 V on "p_max active"; with 0 the worst
+  agreement case is 4e-4 V (``test_fast_osqp_defaults_agree_with_daqp``);
+* ``check_dualgap = False``, polishing off.
 
 The Python wrapper's ``update``/``solve`` add about 40 us per step
 (dictionary of the info, an ``OSQP_INFTY`` lookup and clipping), so the
@@ -39,8 +45,10 @@ compiled solver object is called directly; infinite bounds are replaced by
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse as sp
 
 from mimo_cmp.controllers.mpc.backends import QPBackend, SolveResult, _osqp_status
@@ -67,6 +75,13 @@ class OSQPBackend(QPBackend):
         warm-started from it (primal and dual) and confirms it by its own
         termination test, usually after one iteration. Otherwise the shifted
         warm start is used.
+
+    Attributes
+    ----------
+    last_warm_start : {"lq", "shift", "previous"} or None
+        What the last solve started from: the candidate, the shifted previous
+        solution, or OSQP's own previous iterate (the setup guess on the
+        first solve); ``None`` before the first solve.
     """
 
     name = "osqp"
@@ -138,7 +153,7 @@ class OSQPBackend(QPBackend):
                 self._shift = (zi, np.concatenate([bi, nb + ri]))
         self._resim = shift and self._maps is not None and self._maps.resim is not None
         self._can_shift = False
-        self.last_warm_start = "setup"
+        self.last_warm_start = None  # "lq", "shift" or "previous" after a solve
         if z0 is not None:  # a first guess (the controller passes the steady-state plan)
             # duals of that guess: only the slacks' bounds s >= 0 are active, with multiplier -g_s
             y0 = np.zeros(A.shape[0])
@@ -172,12 +187,12 @@ class OSQPBackend(QPBackend):
         if info.rho_updates and self._reset_rho:
             # a hard solve adapted rho: back to the nominal value for the next one
             ext.update_rho(self._rho)
-        dt = time.perf_counter() - t0
         native = info.status
         status = _osqp_status(native)
         usable = status in ("ok", "inaccurate")
         self._can_shift = usable and self._shift is not None
         z = ext.solution.x if usable else None  # a fresh array on every access
+        dt = time.perf_counter() - t0
         return SolveResult(z, status, int(info.iter), dt, native)
 
     def _set_check(self, ct):
@@ -253,9 +268,6 @@ class _WarmStartMaps:
         K[:nF, :nF] = form.H[np.ix_(F, F)]
         K[nF:, :nF] = Ac[np.ix_(E, F)]
         K[:nF, nF:] = Ac[np.ix_(E, F)].T
-        if np.linalg.cond(K) > 1e12:
-            return
-        Ki = np.linalg.inv(K)
         # entries of g_F and b_E that can be nonzero (the others are structurally 0 for every parameter)
         self.g_live = F[g_dep[F] | (g0[F] != 0)]
         Lm, lba0 = getattr(form, "Lm", None), getattr(form, "lba0", None)
@@ -264,7 +276,22 @@ class _WarmStartMaps:
         else:
             self.b_live = E
         cols = np.concatenate([np.searchsorted(F, self.g_live), nF + np.searchsorted(E, self.b_live)])
-        self._K = np.ascontiguousarray(Ki[:, cols])
+        # the columns of K^-1 that multiply those entries (one LU, no full inverse)
+        rhs = np.zeros((nF + nE, cols.size))
+        rhs[cols, np.arange(cols.size)] = 1.0
+        try:
+            with warnings.catch_warnings():  # a singular K is handled below, not warned about
+                warnings.simplefilter("ignore", scipy.linalg.LinAlgWarning)
+                lu = scipy.linalg.lu_factor(K, check_finite=False)
+        except (np.linalg.LinAlgError, ValueError):
+            return
+        d = np.abs(np.diag(lu[0]))
+        if not np.all(np.isfinite(d)) or d.min() <= 1e-13 * d.max():
+            return  # singular (e.g. a weight of zero leaves a free direction): no candidate
+        Kc = scipy.linalg.lu_solve(lu, rhs, check_finite=False)
+        if not np.all(np.isfinite(Kc)) or np.abs(K @ Kc - rhs).max() > 1e-8 * max(1.0, np.abs(Kc).max()):
+            return
+        self._K = np.ascontiguousarray(Kc)
         self._sign = np.concatenate([-np.ones(self.g_live.size), np.ones(self.b_live.size)])
         self._v = np.empty(cols.size)
         self._ng = self.g_live.size
