@@ -465,3 +465,27 @@ def test_osqp_without_a_candidate_when_the_equality_qp_is_singular():
         be.setup(qp, g, lba, uba)
         res = be.solve(g, lba, uba)
         assert res.status in ("ok", "inaccurate") and be.last_warm_start == "previous"
+
+
+def test_target_projection_is_the_closest_admissible_steady_state(lin_model):
+    """The projection (DAQP active set) against cvxpy + Clarabel on the same 4-variable QP, random cases."""
+    import cvxpy as cp
+
+    form = MPCFormulation(lin_model, MPCSettings(horizon=10), dt=0.01, u_min=0.0, u_max=10.0)
+    nx, s = form.nx, form.settings
+    Tu_r, Tu_d = form._T_r[nx:], form._T_d[nx:]
+    rng = np.random.default_rng(3)
+    n_clipped = 0
+    for _ in range(40):
+        r = psi_to_kpa(rng.uniform(0.0, 7.0, 4)) * (rng.uniform(size=4) > 0.2)
+        d = rng.normal(scale=2.0, size=4)
+        y = form._project(r, d)
+        v = cp.Variable(4)
+        us = Tu_r @ (v - form.y_op) + Tu_d @ d + form.u_op
+        prob = cp.Problem(cp.Minimize(cp.sum_squares(v - r)),
+                          [v <= s.p_max, cp.abs(form._Dadj @ v) <= s.dp_max, us >= form.u_min, us <= form.u_max])
+        prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+        assert prob.status == "optimal"
+        np.testing.assert_allclose(y, v.value, atol=1e-5)
+        n_clipped += not np.allclose(y, r)
+    assert n_clipped > 30  # the cases exercise the limits

@@ -455,27 +455,28 @@ class MPCFormulation:
         return ys, XU[:, :self.nx], XU[:, self.nx:], clipped
 
     def _project(self, r_abs, d):
-        """Admissible steady-state output closest to ``r_abs`` (kPa, absolute)."""
-        import osqp
-        import scipy.sparse as sp
+        """Admissible steady-state output closest to ``r_abs`` (kPa, absolute).
+
+        A 4-variable QP (``min |y - r|^2`` subject to ``y <= p_max``, the wall limits and
+        ``u_min <= us(y, d) <= u_max``) solved exactly by DAQP's active-set method (tens of
+        microseconds; it runs on every step on which a set pressure is inadmissible).
+        """
+        import daqp
 
         s = self.settings
         Tu_r = self._T_r[self.nx:]  # us_dev = Tu_r (ys - y_op) + Tu_d d
         Tu_d = self._T_d[self.nx:]
-        Amat = np.vstack([np.eye(N_U), self._Dadj, Tu_r])
-        u_off = Tu_d @ d - Tu_r @ self.y_op + self.u_op  # us_abs = Tu_r ys_abs + u_off
-        lo = np.concatenate([np.full(N_U, -np.inf), np.full(N_WALL, -s.dp_max), self.u_min - u_off])
-        hi = np.concatenate([np.full(N_U, s.p_max), np.full(N_WALL, s.dp_max), self.u_max - u_off])
         if self._target_qp is None:
-            solver = osqp.OSQP()
-            solver.setup(P=sp.csc_matrix(2.0 * np.eye(N_U)), q=-2.0 * r_abs, A=sp.csc_matrix(Amat), l=lo, u=hi,
-                         eps_abs=1e-9, eps_rel=1e-9, polishing=True, verbose=False, max_iter=20000)
-            self._target_qp = solver
-        else:
-            self._target_qp.update(q=-2.0 * r_abs, l=lo, u=hi)
-        res = self._target_qp.solve(raise_error=False)
-        y = res.x
-        if y is None or not np.all(np.isfinite(y)):
+            self._target_qp = (np.ascontiguousarray(2.0 * np.eye(N_U)),
+                               np.ascontiguousarray(np.vstack([self._Dadj, Tu_r])))
+        H, A = self._target_qp
+        u_off = Tu_d @ d - Tu_r @ self.y_op + self.u_op  # us_abs = Tu_r ys_abs + u_off
+        # simple bounds on y first (DAQP: the first n rows of the bounds), then the general rows
+        bu = np.concatenate([np.full(N_U, s.p_max), np.full(N_WALL, s.dp_max), self.u_max - u_off])
+        bl = np.concatenate([np.full(N_U, -1e30), np.full(N_WALL, -s.dp_max), self.u_min - u_off])
+        y, _, flag, _ = daqp.solve(H, np.ascontiguousarray(-2.0 * r_abs), A, bu, bl,
+                                   np.zeros(bu.size, dtype=np.int32))
+        if flag not in (1, 2) or not np.all(np.isfinite(y)):
             # constraints mutually inconsistent (cannot happen with 0 <= u and p_max > 0): hold 0
             return np.minimum(np.clip(r_abs, 0.0, s.p_max), s.p_max)
         return np.asarray(y, dtype=float)
