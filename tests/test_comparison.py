@@ -147,9 +147,8 @@ def test_reference_bound_matches_a_fresh_solve(tmp_path):
 def test_time_optimal_bound_is_below_every_controller_on_every_step_scenario(tmp_path):
     """Acceptance: a bound that a controller beats is a wrong bound.
 
-    Every registered controller on every step scenario of the default suite (the two per-step
-    solvers of the study's budget, NMPC and cvxpy, on the budget's step scenarios), true
-    pressures, against the bounds of the reference file.
+    Every registered controller on every step scenario of the default suite, true pressures,
+    against the bounds of the reference file (about 1.5 min, most of it the NMPC).
     """
     steps = [e for e in S.suite() if e.is_step]
     assert len(steps) == 10
@@ -157,12 +156,9 @@ def test_time_optimal_bound_is_below_every_controller_on_every_step_scenario(tmp
     for b in bounds.values():
         assert b["status"] == "optimal" and b["verified"] and 0 < b["t_opt_s"] < 1.0
         assert b["t_opt_s"] >= b["mass_bound_s"] - 1e-12  # above the rigorous (weak) mass bound
-    budget = {n: C.BUDGET_SCENARIOS for n in C.DEFAULT_BUDGET}
-    table, _, _, _ = C.compare(list(REGISTRY), steps, bounds=bounds, budget=budget)
+    table, _, _, _ = C.compare(list(REGISTRY), steps, bounds=bounds)
     ran = table[table["n_seeds"] > 0]
-    assert set(ran.controller) == set(REGISTRY)
-    for name in C.DEFAULT_BUDGET:  # the budgeted ones ran the budget's step scenarios
-        assert set(ran.loc[ran.controller == name, "scenario"]) == {e.name for e in steps} & set(C.BUDGET_SCENARIOS)
+    assert len(ran) == len(REGISTRY) * len(steps)  # every controller on every step scenario
     assert ran["ratio_to_t_opt"].notna().all()
     slower = ran["response_time_true_s"] > ran["t_opt_s"]
     assert slower.all(), ran.loc[~slower, ["controller", "scenario", "response_time_true_s", "t_opt_s"]]

@@ -38,10 +38,10 @@ compute times are not reproducible and go to ``timing.csv`` only.
 
 Budget
 ------
-Controllers that loop over the batch with an expensive solve per step
-(:data:`DEFAULT_BUDGET`) run a subset of the scenarios in the default mode; the other
-cells carry the note ``not run in the default mode (budget) ...``. ``--full`` runs
-everything, every Table 1 set pressure, 3 noise seeds and 1000 Monte Carlo plants.
+Every controller runs every scenario in the default mode. A controller listed in
+:data:`DEFAULT_BUDGET` (none by default) would run only the scenarios given there, the
+other cells carrying the note ``not run in the default mode (budget) ...``. ``--full``
+adds every Table 1 set pressure, 3 noise seeds and 1000 Monte Carlo plants.
 """
 
 from __future__ import annotations
@@ -62,13 +62,11 @@ from mimo_cmp.units import kpa_to_psi
 DESCRIPTION = ("Controller comparison: every registered controller on the scenario suite (steps, profiles, recipe, "
                "disturbances, faults), time-optimal bound, ranking, Monte Carlo robustness")
 
-#: controllers (registry names) whose step is an expensive per-member solve: scenarios they run by default
-#: (measured per-step costs on this 2-core machine: cvxpy ~18 ms, NMPC ~28 ms, against 0.4-1.3 ms for the
-#: direct QP backends; a scenario is 400 steps, an event scenario 800 with its event-free twin)
-#: (one scenario of every group: about 80 s for the NMPC and 60 s for cvxpy)
-BUDGET_SCENARIOS = ("single_c2_1psi", "uniform_1psi", "profile_wall_limit", "recipe", "dist_leak_c1",
-                    "fault_valve_stick_c1")
-DEFAULT_BUDGET = {"nmpc": BUDGET_SCENARIOS, "mpc_cvxpy": BUDGET_SCENARIOS}
+#: controller (registry name) -> the scenarios it runs in the default mode, for controllers too slow to
+#: run them all. Empty: every controller runs every scenario (measured on this 2-core machine, the two
+#: slowest, the NMPC at ~11 ms and cvxpy at ~4 ms per step, take about 100 s and 40 s of the ~3.5 min
+#: run). ``compare(budget=...)`` keeps the mechanism for users with slower controllers.
+DEFAULT_BUDGET: dict = {}
 #: controllers of the Monte Carlo in the default mode (the cheap, vectorised ones plus one MPC)
 ROBUST_DEFAULT = ("pi_paper_t2", "pi_tuned", "static_decoupler", "dynamic_ideal", "svd", "lqi", "mpc_daqp")
 #: primary ranking metric per scenario kind
