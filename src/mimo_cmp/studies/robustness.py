@@ -27,6 +27,7 @@ from __future__ import annotations
 import os
 
 from mimo_cmp import robustness
+from mimo_cmp.cli import positive_int
 from mimo_cmp.sweep import DEFAULT_RANGES, SPEC_RESPONSE_TIME_S, SPEC_SSE_PSI
 
 DESCRIPTION = ("Monte Carlo over plant uncertainty (+-15 % time constants, gains, coupling, creep) for every "
@@ -38,15 +39,11 @@ N_DEFAULT, N_FULL, N_QUICK = 200, 1000, 4
 QUICK_NAMES = ("pi_paper_t2", "lqi")
 
 
-def _positive_int(text):
-    from mimo_cmp.cli import positive_int
-
-    return positive_int(text)
 
 
 def add_arguments(parser):
     parser.add_argument("--full", action="store_true", help=f"{N_FULL} plants per controller (default {N_DEFAULT})")
-    parser.add_argument("--n-plants", type=_positive_int, default=None, metavar="N",
+    parser.add_argument("--n-plants", type=positive_int, default=None, metavar="N",
                         help="plants per controller (overrides --full / --quick)")
     parser.add_argument("--controllers", default=None, metavar="A,B,...",
                         help="comma-separated registry names (default: every registered controller)")

@@ -29,11 +29,6 @@ import numpy as np
 import scipy.linalg
 
 from mimo_cmp.controllers.base import Controller, StepInfo
-from mimo_cmp.units import psi_to_kpa
-
-#: A target moved by more than this (kPa, the 0.02 psi accuracy band) from the set pressure
-#: flags ``status = "reference_infeasible"``; a smaller move is only a numerical clip.
-CLIP_TOL_KPA = psi_to_kpa(0.02)
 from mimo_cmp.controllers.mpc.backends import USABLE
 from mimo_cmp.controllers.mpc.formulation import (
     N_SLACK,
@@ -43,12 +38,17 @@ from mimo_cmp.controllers.mpc.formulation import (
     SparseForm,
     default_design_model,
 )
+from mimo_cmp.sim.scenario import Scenario, schedule_value
+from mimo_cmp.units import psi_to_kpa
+
+#: A target moved by more than this (kPa, the 0.02 psi accuracy band) from the set pressure
+#: flags ``status = "reference_infeasible"``; a smaller move is only a numerical clip.
+CLIP_TOL_KPA = psi_to_kpa(0.02)
 
 #: QP form each backend gets by default: OSQP factorises a sparse KKT system, and the
 #: simultaneous form is about 2x faster for it (docs/mpc.md); the dense active-set and interior
 #: point solvers get the small condensed QP.
 DEFAULT_QP_FORM = {"osqp": "sparse"}
-from mimo_cmp.sim.scenario import Scenario, schedule_value
 
 #: a returned plan that violates a hard limit by more than this is rejected as garbage, V;
 #: smaller violations (first-order solvers meet constraints only to their tolerance) are
@@ -196,7 +196,7 @@ class MPC(Controller):
         # phi = [x0, d, u_prev, r_dev], 31 numbers, instead of theta (~200 numbers)
         self._held = self.qp.reduced(f.held_reference_map())
         self._Tu_r, self._Tu_d = f._T_r[nx:], f._T_d[nx:]
-        self._r_key, self._r_ok, self._us_r = None, False, None
+        self._r_key, self._r_ok, self._us_r, self._r_dev = None, False, None, None
         self._u_op_tiled = np.tile(f.u_op, f.N)  # for the plan check
         self._K_y_op = self.kalman_gain @ f.y_op  # constant parts of the estimator's updates
         self._Ba_u_op = self._Ba @ f.u_op
@@ -436,10 +436,6 @@ class MPC(Controller):
         if not np.abs(d).max() <= self.settings.du_max + _CHECK_TOL:
             return None
         return U.reshape(f.N, N_U)
-
-    def _valid(self, z, u_prev):
-        """Whether ``z`` passes :meth:`_valid_plan`."""
-        return self._valid_plan(z, u_prev) is not None
 
     def _fallback(self, m):
         """Shifted previous plan while it lasts, then the safe command; always rate-limited."""

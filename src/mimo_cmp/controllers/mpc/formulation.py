@@ -352,7 +352,6 @@ class MPCFormulation:
         self._T_r = Minv[:, nx:]                      # (nx+4, 4) per unit r (deviation)
         self._T_d = Minv[:, :nx] @ Bd - Minv[:, nx:] @ Cd
         self._Dadj = Dadj
-        self._target_qp = None
 
     # --- per-step vectors --------------------------------------------------------
     def theta(self, x0, d, u_prev, Ys, Us, xsN) -> np.ndarray:
@@ -457,29 +456,57 @@ class MPCFormulation:
     def _project(self, r_abs, d):
         """Admissible steady-state output closest to ``r_abs`` (kPa, absolute).
 
-        A 4-variable QP (``min |y - r|^2`` subject to ``y <= p_max``, the wall limits and
-        ``u_min <= us(y, d) <= u_max``) solved exactly by DAQP's active-set method (tens of
-        microseconds; it runs on every step on which a set pressure is inadmissible).
+        :func:`closest_admissible_pressures` with the command limits of the
+        steady state under ``d`` as extra rows: ``u_min <= us(y, d) <= u_max``.
         """
-        import daqp
-
         s = self.settings
         Tu_r = self._T_r[self.nx:]  # us_dev = Tu_r (ys - y_op) + Tu_d d
         Tu_d = self._T_d[self.nx:]
-        if self._target_qp is None:
-            self._target_qp = (np.ascontiguousarray(2.0 * np.eye(N_U)),
-                               np.ascontiguousarray(np.vstack([self._Dadj, Tu_r])))
-        H, A = self._target_qp
         u_off = Tu_d @ d - Tu_r @ self.y_op + self.u_op  # us_abs = Tu_r ys_abs + u_off
-        # simple bounds on y first (DAQP: the first n rows of the bounds), then the general rows
-        bu = np.concatenate([np.full(N_U, s.p_max), np.full(N_WALL, s.dp_max), self.u_max - u_off])
-        bl = np.concatenate([np.full(N_U, -1e30), np.full(N_WALL, -s.dp_max), self.u_min - u_off])
-        y, _, flag, _ = daqp.solve(H, np.ascontiguousarray(-2.0 * r_abs), A, bu, bl,
-                                   np.zeros(bu.size, dtype=np.int32))
-        if flag not in (1, 2) or not np.all(np.isfinite(y)):
-            # constraints mutually inconsistent (cannot happen with 0 <= u and p_max > 0): hold 0
-            return np.minimum(np.clip(r_abs, 0.0, s.p_max), s.p_max)
-        return np.asarray(y, dtype=float)
+        return closest_admissible_pressures(r_abs, s.p_max, s.dp_max, rows=Tu_r, rows_lo=self.u_min - u_off,
+                                            rows_hi=self.u_max - u_off)
+
+
+def closest_admissible_pressures(r, p_max, dp_max, *, p_min=-np.inf, rows=None, rows_lo=None, rows_hi=None):
+    """The pressures closest to ``r`` that respect the chamber and wall limits (and extra linear rows).
+
+    ``min |y - r|^2`` subject to ``p_min <= y <= p_max``, ``|y_i - y_(i+1)| <= dp_max``
+    and ``rows_lo <= rows @ y <= rows_hi``: a 4-variable QP, solved exactly by DAQP's
+    active-set method (tens of microseconds). Used by the linear MPC's target calculation
+    (extra rows: the steady-state command limits) and by the NMPC (``p_min = 0``).
+
+    Parameters
+    ----------
+    r : (4,) ndarray, kPa
+    p_max, dp_max : float, kPa
+    p_min : float, kPa
+    rows : (k, 4) ndarray, optional
+    rows_lo, rows_hi : (k,) ndarray, optional
+
+    Returns
+    -------
+    (4,) ndarray, kPa
+        The projection; if the limits are mutually inconsistent (DAQP reports it
+        infeasible; cannot happen with ``p_min <= 0 < p_max`` and rows admitting ``y = 0``),
+        ``r`` clipped to ``[max(p_min, 0), p_max]``.
+    """
+    import daqp
+
+    r = np.asarray(r, dtype=float)
+    D = np.eye(N_U)[:-1] - np.eye(N_U)[1:]  # adjacent walls
+    rows = np.zeros((0, N_U)) if rows is None else np.asarray(rows, dtype=float)
+    A = np.ascontiguousarray(np.vstack([D, rows]))
+    big = 1e30
+    # the simple bounds on y first (DAQP's first n rows of the bounds), then the general rows
+    bu = np.concatenate([np.full(N_U, p_max), np.full(N_WALL, dp_max),
+                         np.full(0, 0.0) if rows_hi is None else np.minimum(rows_hi, big)])
+    bl = np.concatenate([np.full(N_U, max(p_min, -big)), np.full(N_WALL, -dp_max),
+                         np.full(0, 0.0) if rows_lo is None else np.maximum(rows_lo, -big)])
+    y, _, flag, _ = daqp.solve(np.ascontiguousarray(2.0 * np.eye(N_U)), np.ascontiguousarray(-2.0 * r), A, bu, bl,
+                               np.zeros(bu.size, dtype=np.int32))
+    if flag not in (1, 2) or not np.all(np.isfinite(y)):
+        return np.clip(r, max(p_min, 0.0), p_max)
+    return np.asarray(y, dtype=float)
 
 
 def default_design_model() -> LinearModel:

@@ -54,7 +54,7 @@ import numpy as np
 
 from mimo_cmp.controllers.base import Controller
 from mimo_cmp.controllers.mpc.controller import MPCStepInfo
-from mimo_cmp.controllers.mpc.formulation import MPCSettings
+from mimo_cmp.controllers.mpc.formulation import MPCSettings, closest_admissible_pressures
 from mimo_cmp.plants import head as _head
 from mimo_cmp.plants.params import HeadParams, Plant
 
@@ -193,6 +193,7 @@ class NMPC(Controller):
         self.ipopt_options = {**DEFAULT_IPOPT_OPTIONS, **(ipopt_options or {})}
         self._solver = None
         self._members = []
+        self._r_cache = {}  # set pressures (bytes) -> admissible set pressures, kPa
 
     def hyperparameters(self):
         return {**super().hyperparameters(), **self.settings.to_dict(), "disturbance_filter": self.disturbance_filter,
@@ -324,7 +325,8 @@ class NMPC(Controller):
 
     def _admissible_reference(self, r):
         """The set pressures (4,) kPa the NLP tracks: ``r`` itself if it respects ``p_max`` and ``dp_max``,
-        else the closest pressures that do (Euclidean; a 4-variable QP, cached per ``r``).
+        else the closest pressures that do (:func:`~mimo_cmp.controllers.mpc.formulation.closest_admissible_pressures`,
+        cached per ``r``).
 
         Without this the slack of a limit that the current state already exceeds is a sunk
         cost (the slacks are horizon-wide), and a reference beyond the limit would hold the
@@ -335,21 +337,9 @@ class NMPC(Controller):
         if np.all(r <= s.p_max + 1e-9) and np.all(dp <= s.dp_max + 1e-9):
             return r, False
         key = r.tobytes()
-        cache = self.__dict__.setdefault("_r_cache", {})
+        cache = self._r_cache
         if key not in cache:
-            import osqp
-            import scipy.sparse as sp
-
-            D = np.array([[1.0, -1, 0, 0], [0, 1, -1, 0], [0, 0, 1, -1]])
-            qp = osqp.OSQP()
-            qp.setup(P=sp.csc_matrix(2.0 * np.eye(N_U)), q=-2.0 * r, A=sp.csc_matrix(np.vstack([np.eye(N_U), D])),
-                     l=np.concatenate([np.zeros(N_U), np.full(3, -s.dp_max)]),
-                     u=np.concatenate([np.full(N_U, s.p_max), np.full(3, s.dp_max)]),
-                     eps_abs=1e-9, eps_rel=1e-9, polishing=True, verbose=False, max_iter=20000)
-            x = qp.solve(raise_error=False).x
-            if x is None or not np.all(np.isfinite(x)):  # cannot happen: r = 0 is admissible
-                x = np.zeros(N_U)
-            cache[key] = np.asarray(x, dtype=float)
+            cache[key] = closest_admissible_pressures(r, s.p_max, s.dp_max, p_min=0.0)
         return cache[key], True
 
     @staticmethod
