@@ -33,12 +33,14 @@ def open_loop(plant):
 
 
 def test_leak_lowers_open_loop_pressure_to_the_resistive_divider(default_plant):
-    """Steady state with a leak g: (K u - p)/R = g p, so p = K u / (1 + g R); other chambers unchanged."""
+    """Steady state with a leak g on top of the head's own leak g0: (K u - p)/R = (g + g0) p, so
+    p = K u / (1 + (g + g0) R); other chambers unchanged."""
     g = 0.2
     res = simulate(default_plant, open_loop(default_plant), hold_scenario((Leak(chamber=2, t_start=0.5, conductance=g),),
                                                                           duration=8.0))
     R = np.asarray(default_plant.head.resistance)
-    expected = P0[1] / (1.0 + g * R[1])
+    g0 = np.asarray(default_plant.head.leak)
+    expected = P0[1] / (1.0 + (g + g0[1]) * R[1])
     p_end = res.p[-1]
     # the dead band and D/A quantisation move the held command by < 1 mV (0.01 kPa)
     assert p_end[1] == pytest.approx(expected, abs=0.02)
@@ -60,8 +62,8 @@ def test_supply_drop_scales_the_regulator_gain(default_plant):
 
 
 def test_pad_load_conserves_gas_when_the_valves_cannot_flow(default_plant):
-    """With no flow (huge resistance) d(PV)/dt = 0: P (V - v_pad) stays constant through the load step."""
-    h = default_plant.head.replace(resistance=np.full(4, 1e12))
+    """With no flow (huge resistance, no leak) d(PV)/dt = 0: P (V - v_pad) stays constant through the load step."""
+    h = default_plant.head.replace(resistance=np.full(4, 1e12), leak=np.zeros(4))
     plant = default_plant.replace(head=h)
     ev = PadLoad(t_start=0.2, volume=[1.0, 0.5, 0.3, 0.1], ramp=0.1)
     sc = hold_scenario((ev,), duration=1.0)

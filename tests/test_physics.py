@@ -31,8 +31,8 @@ from mimo_cmp.units import kpa_to_psi, psi_to_kpa
 
 # --------------------------------------------------------------------------- mass balance
 def test_closed_chambers_conserve_gas(default_plant):
-    """With the valves cut off, every chamber keeps its amount of gas ``P V`` while walls and creep move."""
-    head = default_plant.head.replace(fill_max=1e-12, vent_max=1e-12)
+    """With the valves cut off (and no leak), every chamber keeps its amount of gas ``P V`` while walls and creep move."""
+    head = default_plant.head.replace(fill_max=1e-12, vent_max=1e-12, leak=np.zeros(4))
     prm = prepare(head)
     p0 = np.array([10.0, 25.0, 5.0, 30.0])  # kPa; large differences: the walls travel far
     x = np.concatenate([p0, np.zeros(4), np.zeros(4), np.zeros(3)])[None]  # walls and creep unsettled
@@ -95,13 +95,38 @@ def test_steady_state_is_not_an_equilibrium_for_other_command(default_plant):
 
 def test_open_loop_settles_at_static_gain(quiet_plant):
     u = np.array([1.5, 0.8, 2.2, 0.5])  # V
-    gain = quiet_plant.head.valve_gain
+    head = quiet_plant.head
     ctrl = OpenLoop(times=[0.0], commands=[u])
-    sc = Scenario(20.0, [0.0], [gain * u], p0=np.zeros(4))
+    sc = Scenario(20.0, [0.0], [head.valve_gain * u], p0=np.zeros(4))
     res = simulate(quiet_plant, ctrl, sc)
+    # the valve feeds the leak through R: (K u - p) / R = leak p, so p = K u / (1 + R leak)
+    expected = head.valve_gain * u / (1.0 + head.resistance * head.leak)
+    assert np.all(expected < head.valve_gain * u)  # the leak is on (the check below would pass without it)
     # 1e-3 kPa after 20 s: more than 10 creep time constants, the slowest mode
-    np.testing.assert_allclose(res.p[-1], gain * u, atol=1e-3)
-    np.testing.assert_allclose(res.y[-1], gain * u, atol=1e-3)  # ideal sensor: y == p
+    np.testing.assert_allclose(res.p[-1], expected, atol=1e-3)
+    np.testing.assert_allclose(res.y[-1], expected, atol=1e-3)  # ideal sensor: y == p
+
+
+def test_sealed_chamber_loses_gas_through_its_leak_only(default_plant):
+    """Valves cut off: d(P V)/dt = -p_atm leak p exactly (mass balance of the leak), while walls and creep move."""
+    head = default_plant.head.replace(fill_max=1e-12, vent_max=1e-12)
+    prm = prepare(head)
+    x = np.concatenate([[20.0, 25.0, 10.0, 30.0], np.zeros(4), np.zeros(4), np.zeros(3)])[None]
+    u = np.zeros((1, 4))
+    h, gas, loss = 1e-3, [], []
+    for _ in range(2000):  # 2 s
+        gas.append((x[0, SL_P] + head.p_atm) * chamber_volume(x, prm)[0])
+        loss.append(head.p_atm * head.leak * x[0, SL_P])
+        x = rk4(x, u, prm, h, 1)
+    gas, loss = np.array(gas), np.array(loss)
+    # the change of P V over 2 s is the integrated leak flow (trapezoid rule, 1 ms steps: 1e-6 relative)
+    lost = np.sum(0.5 * (loss[1:] + loss[:-1]), axis=0) * h
+    np.testing.assert_allclose(gas[0] - gas[-1], lost, rtol=1e-5)
+    assert np.all(lost > 1e-3 * (gas[0] - head.p_atm * head.volume))  # it acted (the check above is not 0 = 0)
+    # and the shipped head's leak is the documented assumption: leak = V0 / (p_atm tau)
+    from mimo_cmp.plants.params import LEAK_DECAY_TAU_S
+
+    np.testing.assert_allclose(head.leak, head.volume / (head.p_atm * LEAK_DECAY_TAU_S), rtol=1e-12)
 
 
 # --------------------------------------------------------------------------- NumPy vs CasADi

@@ -42,6 +42,7 @@ integrator is clamped to the demand range of the valves.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -164,8 +165,78 @@ class IntegralSeparationPI(Controller):
         """Half-width ``eps(r)`` of the integral band, kPa, for set pressures ``r`` in kPa."""
         return np.maximum(self.separation * np.abs(r) / (1.0 + self.kp), psi_to_kpa(self.separation_abs))
 
+    def _fast_constants(self):
+        """The gains as Python floats, for :meth:`_step_one` (rebuilt when the gains change)."""
+        fc = getattr(self, "_fast", None)
+        if fc is None or fc[0] is not self.kp or fc[1] is not self._kpki_dt:
+            kp = self.kp.tolist()
+            fc = (self.kp, self._kpki_dt, kp, self._kpki_dt.tolist(), [1.0 + k for k in kp],
+                  float(psi_to_kpa(self.separation_abs)))
+            self._fast = fc
+        return fc
+
+    def _step_one(self, y, r):
+        """:meth:`step` for one run in Python floats: the same operations in the same order, so the same bits.
+
+        Returns ``None`` (and changes nothing) when the input is not one finite run of float64
+        arrays with ``(4,)`` gains; :meth:`step` then takes the vectorised path, which also
+        raises the errors.
+        """
+        if (type(y) is not np.ndarray or type(r) is not np.ndarray or y.dtype != np.float64
+                or r.dtype != np.float64 or self.kp.ndim != 1):
+            return None
+        shape = y.shape
+        if not (shape == (4,) or shape == (1, 4)) or not (r.shape == shape or r.shape == (4,)):
+            return None
+        yl = y.ravel().tolist()
+        rl = r.ravel().tolist()
+        if not math.isfinite(sum(yl) + sum(rl)):
+            return None
+        _, _, kp, kpki, opk, band_abs = self._fast_constants()
+        integ = self._integ
+        if integ is None:
+            integ = ([0.0] * 4 if self._u0 is None
+                     else np.broadcast_to(self._u0 * self.valve_gain, shape).ravel().tolist())
+        elif type(integ) is not list:
+            integ = integ.ravel().tolist()
+        vg, u_min, u_max, sep = self.valve_gain, self.u_min, self.u_max, self.separation
+        lo, hi = u_min * vg, u_max * vg
+        u, new, sat, on = [0.0] * 4, [0.0] * 4, [False] * 4, [False] * 4
+        for i in range(4):
+            ri = rl[i]
+            e = ri - yl[i]
+            ii = integ[i]
+            demand = kp[i] * e + ii
+            band = sep * abs(ri) / opk[i]
+            if band < band_abs:
+                band = band_abs
+            vent = ri <= 0.0
+            integrate = (abs(e) <= band and not (demand >= hi and e > 0) and not (demand <= lo and e < 0)
+                         and not vent)
+            if vent:
+                u[i] = u_min
+                new[i] = ii if integrate else 0.0
+            else:
+                v = demand / vg
+                u[i] = u_max if v > u_max else (u_min if v < u_min else v)
+                if integrate:
+                    v = ii + kpki[i] * e
+                    new[i] = hi if v > hi else (lo if v < lo else v)
+                else:
+                    new[i] = ii
+            sat[i] = not vent and (demand <= lo or demand >= hi)
+            on[i] = integrate
+        self._integ = new
+        self._info = PIStepInfo(saturated=np.array(sat).reshape(shape), integrating=np.array(on).reshape(shape))
+        return np.array(u).reshape(shape)
+
     def step(self, y, r):
+        u = self._step_one(y, r)
+        if u is not None:
+            return u
         y, r = self._check_io(y, r)
+        if type(self._integ) is list:  # state left by the one-run path
+            self._integ = np.array(self._integ).reshape(y.shape)
         if self._integ is None:  # integrator state: pressure demand, kPa
             self._integ = (np.zeros_like(y) if self._u0 is None
                            else np.broadcast_to(self._u0 * self.valve_gain, y.shape).copy())

@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from mimo_cmp.evaluation.perturb import perturbed_heads
-from mimo_cmp.plants.actuators import ValveDeadband, measure, saturate_command
+from mimo_cmp.plants.actuators import Valve, measure, saturate_command, sensor_errors, sensor_offset
 from mimo_cmp.plants.head import SL_P, dynamics, prepare, steady_state
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.sim.scenario import Scenario
@@ -70,8 +70,9 @@ def best_of(fn, repeats):
 def per_sample_loop(plant: Plant, controller, sc: Scenario, seed: int, integrate):
     """The closed loop of :func:`simulate`, one run, plant advanced by ``integrate(x, u, t0, t1)``.
 
-    Same sensor noise (generator of ``seed``), sensor and actuator models,
-    bumpless start and controller as :func:`simulate`.
+    Same sensor noise and sensor errors (drawn from ``seed``), sensor and actuator models
+    (D/A, valve resolution and hysteresis), bumpless start and controller as :func:`simulate`
+    (without events).
 
     Returns
     -------
@@ -84,16 +85,18 @@ def per_sample_loop(plant: Plant, controller, sc: Scenario, seed: int, integrate
     n = sc.n_steps
     ref = sc.reference()
     noise = noise_matrix([seed], n, sen.noise_std)[:, 0, :]
+    offset0, span, drift = (a[0] for a in sensor_errors([seed], sen))
     x, u0 = steady_state(sc.p0, plant.head)
     u0_da = saturate_command(u0, act)
     controller.reset(y0=x[SL_P].copy(), u0=u0_da.copy())
-    valve = ValveDeadband(act)
+    valve = Valve(act)
     valve.reset(u0_da)
     p_rec = np.empty((n, 4))
     uv_rec = np.empty((n, 4))
+    t = sc.time()
     for k in range(n):
         p_rec[k] = x[SL_P]
-        y = measure(x[SL_P], noise[k], sen)
+        y = measure(x[SL_P], noise[k], sen, offset=sensor_offset(offset0, drift, t[k]), span=span)
         u = controller.step(y, ref[k])
         uv_rec[k] = valve(saturate_command(u, act))
         x = integrate(x, uv_rec[k].copy(), k * sc.dt, (k + 1) * sc.dt)

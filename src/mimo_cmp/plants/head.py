@@ -15,7 +15,8 @@ actuator's saturation, D/A quantisation and dead band, see
 Equations, per chamber ``i`` (PLANT.md), with ``P_i = p_i + p_atm``:
 
 * valve:   ``tau_valve dp_valve/dt = K u - p_valve``
-* flow:    ``q = clip((p_valve - p) / R, -vent_max, fill_max)``  (standard cm^3/s)
+* flow:    ``q = clip((p_valve - p) / R, -vent_max, fill_max) - leak p``  (standard cm^3/s; the
+  second term is the chamber's small leak to the atmosphere)
 * walls:   ``wall_tau dw/dt = wall_max tanh((p_i - p_j) / wall_psat) - w``
 * creep:   ``creep_tau dv_creep/dt = creep_gain p - v_creep``
 * volume:  ``V_i = V0_i + compliance_i p_i + v_creep_i + w_(i,i+1) - w_(i-1,i)``
@@ -51,7 +52,8 @@ STATE_NAMES = (
 #: Units of the states, in the order of :data:`STATE_NAMES`.
 STATE_UNITS = ["kPa"] * 8 + ["cm^3"] * 7
 
-_ZONE_FIELDS = ("volume", "compliance", "resistance", "fill_max", "vent_max", "creep_gain", "valve_gain", "valve_tau")
+_ZONE_FIELDS = ("volume", "compliance", "resistance", "fill_max", "vent_max", "creep_gain", "valve_gain", "valve_tau",
+                "leak")
 _WALL_FIELDS = ("wall_max", "wall_psat")
 _SCALAR_FIELDS = ("creep_tau", "wall_tau", "p_atm")
 
@@ -137,6 +139,20 @@ class _CasadiOps:
         return self.ca.mtimes(self._map_t, v)
 
 
+class _CasadiEngineOps(_CasadiOps):
+    """CasADi backend that evaluates in exactly the order of :class:`_NumpyOps` (for generated C code).
+
+    The simulator's compiled engine (:mod:`mimo_cmp.sim.engine`) generates C from
+    :func:`dynamics` through this shim; summing the volumes term by term as NumPy does (and not
+    as a sparse product, whose order differs) makes the generated code round as NumPy does,
+    operation for operation (``tanh`` comes from the C library, and may differ in the last bit).
+    """
+
+    def volume_gain(self, v):
+        ca = self.ca
+        return ca.vertcat(v[0] + v[4], (v[1] + v[5]) - v[4], (v[2] + v[6]) - v[5], v[3] - v[6])
+
+
 NUMPY = _NumpyOps()
 
 
@@ -158,9 +174,11 @@ def dynamics(x, u, prm, ops=NUMPY, dist=None):
         Exogenous disturbances (NumPy only; see :mod:`mimo_cmp.sim.events`), each
         ``(..., 4)`` broadcastable against ``x[..., :4]`` or ``None``: ``valve_scale``
         and ``fill_scale`` (factors on ``K`` and ``fill_max``, supply drop), ``leak``
-        (cm^3/s per kPa: extra outflow ``leak * p``), ``pad_volume`` (cm^3 taken from
-        each chamber by the pad) and ``pad_rate`` (cm^3/s, its time derivative).
-        ``None`` (default): the undisturbed head.
+        (cm^3/s per kPa: extra outflow ``leak * p`` on top of the head's own leak),
+        ``pad_volume`` (cm^3 taken from each chamber by the pad) and ``pad_rate`` (cm^3/s,
+        its time derivative). ``None`` (default): the undisturbed head. (The compiled
+        engine passes every field, neutral where no event acts: a factor 1, a leak and a
+        pad volume 0, which change no bit of the result.)
 
     Returns
     -------
@@ -175,16 +193,17 @@ def dynamics(x, u, prm, ops=NUMPY, dist=None):
 
     # valve, creep and walls are first-order lags towards these targets
     target = ops.cat([valve_gain * u, prm.creep_gain * p,
-                      prm.wall_max * ops.tanh(ops.wall_dp(p) / prm.wall_psat)])
-    d_lag = (target - lag_states) / prm.lag_tau
+                      prm.wall_max * ops.tanh(ops.wall_dp(p) * prm.inv_wall_psat)])
+    d_lag = (target - lag_states) * prm.inv_lag_tau
 
-    q = ops.clip((p_valve - p) / prm.resistance, prm.neg_vent_max, fill_max)
+    leak = prm.leak
+    if dist is not None and dist.leak is not None:
+        leak = leak + dist.leak
+    q = ops.clip((p_valve - p) * prm.inv_resistance, prm.neg_vent_max, fill_max) - leak * p
     p_abs = p + prm.p_atm
     volume = prm.volume + prm.compliance * p + ops.volume_gain(volume_states)
     d_volume_other = ops.volume_gain(ops.part(d_lag, slice(4, 11)))
     if dist is not None:
-        if dist.leak is not None:
-            q = q - dist.leak * p
         if dist.pad_volume is not None:
             volume = volume - dist.pad_volume
             d_volume_other = d_volume_other - dist.pad_rate
@@ -199,7 +218,7 @@ def chamber_volume(x, prm, ops=NUMPY):
 
 
 def flow(x, prm, ops=NUMPY):
-    """Flow from each valve into its chamber, standard cm^3/s, shape ``(..., 4)``."""
+    """Flow from each valve into its chamber (before the leak), standard cm^3/s, shape ``(..., 4)``."""
     p_valve = ops.part(x, SL_VALVE)
     p = ops.part(x, SL_P)
     return ops.clip((p_valve - p) / prm.resistance, -prm.vent_max, prm.fill_max)
@@ -217,9 +236,10 @@ def steady_state(p, prm):
     Returns
     -------
     x : (..., 15) ndarray
-        Equilibrium state (no flow, walls and creep settled).
+        Equilibrium state (walls and creep settled; the valve feeds exactly the leak,
+        ``p_valve = p + R leak p``).
     u : (..., 4) ndarray, V
-        Valve command ``p / K`` that holds it.
+        Valve command ``p_valve / K`` that holds it.
     """
     p = np.asarray(p, dtype=float)
     if p.shape[-1:] != (N_ZONES,):
@@ -228,8 +248,9 @@ def steady_state(p, prm):
         raise ValueError("p must be finite")
     w = prm.wall_max * np.tanh((p[..., :-1] - p[..., 1:]) / prm.wall_psat)
     p_b = np.broadcast_to(p, w.shape[:-1] + (N_ZONES,))
-    x = np.concatenate([p_b, p_b, prm.creep_gain * p_b, w], axis=-1)
-    return x, p_b / prm.valve_gain
+    p_valve = p_b + prm.resistance * (prm.leak * p_b)
+    x = np.concatenate([p_b, p_valve, prm.creep_gain * p_b, w], axis=-1)
+    return x, p_valve / prm.valve_gain
 
 
 def _lag_tau(valve_tau, creep_tau, wall_tau):
@@ -251,9 +272,11 @@ def prepare(params) -> SimpleNamespace:
     namespace
         Same field names as :class:`HeadParams`; for one ``HeadParams``,
         chamber fields ``(4,)``, wall fields ``(3,)``, floats for scalars; for
-        a sequence, ``(B, 4)``, ``(B, 3)`` and ``(B, 1)``. Plus two derived
+        a sequence, ``(B, 4)``, ``(B, 3)`` and ``(B, 1)``. Plus derived
         fields: ``lag_tau``, the time constants of the lag states ``x[4:15]``,
-        and ``neg_vent_max``.
+        ``neg_vent_max``, and the reciprocals ``inv_lag_tau``, ``inv_resistance``,
+        ``inv_wall_psat`` (:func:`dynamics` multiplies by them: a division costs several
+        multiplications, and the simulator evaluates the right-hand side 8 times a sample).
     """
     if isinstance(params, SimpleNamespace):
         return params
@@ -270,12 +293,71 @@ def prepare(params) -> SimpleNamespace:
         ns[name] = float(arr[0, 0]) if single else arr
     ns["lag_tau"] = _lag_tau(ns["valve_tau"], ns["creep_tau"], ns["wall_tau"])
     ns["neg_vent_max"] = -ns["vent_max"]
+    ns.update(_reciprocals(ns))
     return SimpleNamespace(**ns)
 
 
-def casadi_ops():
-    """The CasADi backend shim for :func:`dynamics`."""
-    return _CasadiOps()
+def _reciprocals(ns):
+    return {"inv_lag_tau": 1.0 / ns["lag_tau"], "inv_resistance": 1.0 / ns["resistance"],
+            "inv_wall_psat": 1.0 / ns["wall_psat"]}
+
+
+def casadi_ops(*, numpy_order: bool = False):
+    """The CasADi backend shim for :func:`dynamics`.
+
+    Parameters
+    ----------
+    numpy_order : bool
+        Evaluate in exactly NumPy's order (for generated C code that must round as the
+        NumPy simulator does); default: the plain CasADi shim (linearisation, MPC).
+    """
+    return _CasadiEngineOps() if numpy_order else _CasadiOps()
+
+
+#: Layout of the per-run parameter vector of the compiled engine: (field, length), in order; the
+#: fields of HeadParams, then the derived reciprocals of :func:`prepare` (computed once per run,
+#: not in every evaluation).
+PARAM_LAYOUT = tuple([(name, N_ZONES) for name in _ZONE_FIELDS] + [(name, N_WALLS) for name in _WALL_FIELDS]
+                     + [(name, 1) for name in _SCALAR_FIELDS]
+                     + [("inv_lag_tau", 2 * N_ZONES + N_WALLS), ("inv_resistance", N_ZONES),
+                        ("inv_wall_psat", N_WALLS)])
+#: Length of that vector.
+N_PARAMS = sum(n for _, n in PARAM_LAYOUT)
+
+
+def param_matrix(heads) -> np.ndarray:
+    """The head parameters of a batch as rows of the engine's parameter vector.
+
+    Parameters
+    ----------
+    heads : sequence of HeadParams (length B)
+
+    Returns
+    -------
+    (B, N_PARAMS) ndarray, C-contiguous; columns in the order of :data:`PARAM_LAYOUT`.
+    """
+    heads = list(heads)
+    ns = vars(prepare(heads))
+    return np.ascontiguousarray(np.concatenate([np.asarray(ns[name], dtype=float).reshape(len(heads), n)
+                                                for name, n in PARAM_LAYOUT], axis=1))
+
+
+def casadi_param_namespace(theta):
+    """A CasADi parameter vector (``N_PARAMS`` x 1, symbolic) as the namespace :func:`dynamics` reads.
+
+    The same fields as :func:`prepare` returns, taken from ``theta`` in the order of
+    :data:`PARAM_LAYOUT`, with the derived ``lag_tau`` and ``neg_vent_max``.
+    """
+    import casadi as ca
+
+    ns, i = {}, 0
+    for name, n in PARAM_LAYOUT:
+        ns[name] = theta[i:i + n] if n > 1 else theta[i]
+        i += n
+    ns["lag_tau"] = ca.vertcat(ns["valve_tau"], ca.repmat(ns["creep_tau"], N_ZONES, 1),
+                               ca.repmat(ns["wall_tau"], N_WALLS, 1))
+    ns["neg_vent_max"] = -ns["vent_max"]
+    return SimpleNamespace(**ns)
 
 
 def casadi_params(prm: HeadParams) -> SimpleNamespace:
@@ -287,8 +369,12 @@ def casadi_params(prm: HeadParams) -> SimpleNamespace:
         ns[name] = ca.DM(np.asarray(getattr(prm, name)).reshape(-1, 1))
     for name in _SCALAR_FIELDS:
         ns[name] = float(getattr(prm, name))
-    ns["lag_tau"] = ca.DM(_lag_tau(np.asarray(prm.valve_tau), prm.creep_tau, prm.wall_tau).reshape(-1, 1))
+    lag_tau = _lag_tau(np.asarray(prm.valve_tau), prm.creep_tau, prm.wall_tau)
+    ns["lag_tau"] = ca.DM(lag_tau.reshape(-1, 1))
     ns["neg_vent_max"] = -ns["vent_max"]
+    rec = _reciprocals({"lag_tau": lag_tau, "resistance": np.asarray(prm.resistance),
+                        "wall_psat": np.asarray(prm.wall_psat)})
+    ns.update({k: ca.DM(v.reshape(-1, 1)) for k, v in rec.items()})
     return SimpleNamespace(**ns)
 
 

@@ -46,6 +46,9 @@ N_WALLS = N_ZONES - 1
 #: Rated command range of the proportional valves, V. A parameter file may
 #: narrow it but never exceed it.
 VALVE_RATED_RANGE_V = (0.0, 10.0)
+#: Assumed decay time constant of a sealed chamber through its leak, s (``docs/model.md``): the
+#: documented leak assumption, ``leak_i = volume_i / (p_atm * LEAK_DECAY_TAU_S)``.
+LEAK_DECAY_TAU_S = 300.0
 
 DEFAULT_PARAMS_FILE = "default_head.toml"
 
@@ -65,6 +68,7 @@ HEAD_ASSUMPTIONS = {
     "wall_tau": 0.02,
     "valve_gain": [10.0, 10.0, 10.0, 10.0],
     "valve_tau": [0.033, 0.033, 0.033, 0.033],
+    "leak": [v / (P_ATM_KPA * LEAK_DECAY_TAU_S) for v in (70.0, 50.0, 40.0, 15.0)],
     "p_atm": P_ATM_KPA,
 }
 
@@ -164,6 +168,10 @@ class HeadParams(_ParamsMixin):
         Static gain of the proportional valves.
     valve_tau : (4,) array, s
         First-order lag of the valves (0.1 s response time = 3 tau).
+    leak : (4,) array, cm^3/s per kPa
+        Conductance of each chamber's small leak to the atmosphere (seals, fittings, the
+        rotary union): extra outflow ``leak * p`` (standard cm^3/s). The valve supplies it in
+        steady state, so holding ``p`` takes ``(1 + R leak) p / K`` volts.
     p_atm : float, kPa (absolute)
         Ambient pressure.
     """
@@ -180,13 +188,14 @@ class HeadParams(_ParamsMixin):
     wall_tau: float = field(default_factory=functools.partial(_calibrated, "head", "wall_tau"))
     valve_gain: np.ndarray = field(default_factory=functools.partial(_calibrated, "head", "valve_gain"))
     valve_tau: np.ndarray = field(default_factory=functools.partial(_calibrated, "head", "valve_tau"))
+    leak: np.ndarray = field(default_factory=functools.partial(_calibrated, "head", "leak"))
     p_atm: float = field(default_factory=functools.partial(_calibrated, "head", "p_atm"))
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen)
         for name in ("volume", "resistance", "fill_max", "vent_max", "valve_gain", "valve_tau"):
             set_(name, _as_array(name, getattr(self, name), N_ZONES, positive=True))
-        for name in ("compliance", "creep_gain"):
+        for name in ("compliance", "creep_gain", "leak"):
             set_(name, _as_array(name, getattr(self, name), N_ZONES, nonnegative=True))
         set_("wall_max", _as_array("wall_max", self.wall_max, N_WALLS, nonnegative=True))
         set_("wall_psat", _as_array("wall_psat", self.wall_psat, N_WALLS, positive=True))
@@ -219,14 +228,21 @@ class ActuatorParams(_ParamsMixin):
         Resolution of the D/A converter over ``[u_min, u_max]``; 0 disables
         quantisation.
     deadband : float, V
-        Minimum response: a command change smaller than this does not move the
-        valve (solenoid inertia, spring preload, friction; paper section 4).
+        Resolution (minimum response): a command change smaller than this does not move
+        the valve (solenoid inertia, spring preload, friction; paper section 4; the
+        "sensitivity" of a regulator's datasheet).
+    hysteresis : float, V
+        Width of the valve's hysteresis band: the output follows the command on the rising
+        branch and lags it by up to ``hysteresis`` volts when the command falls (the
+        difference between the rising and falling characteristics of a datasheet). At the
+        bottom of the command range the valve vents whatever its history.
     """
 
     u_min: float = field(default_factory=functools.partial(_calibrated, "actuator", "u_min"))
     u_max: float = field(default_factory=functools.partial(_calibrated, "actuator", "u_max"))
     dac_bits: int = field(default_factory=functools.partial(_calibrated, "actuator", "dac_bits"))
     deadband: float = field(default_factory=functools.partial(_calibrated, "actuator", "deadband"))
+    hysteresis: float = field(default_factory=functools.partial(_calibrated, "actuator", "hysteresis"))
 
     def __post_init__(self):
         lo, hi = VALVE_RATED_RANGE_V
@@ -244,6 +260,10 @@ class ActuatorParams(_ParamsMixin):
         if db >= 0.1 * (u_max - u_min):
             raise ValueError(f"deadband {db} V is implausibly large (>= 10 % of the command range)")
         object.__setattr__(self, "deadband", db)
+        hy = _as_scalar("hysteresis", self.hysteresis, nonnegative=True)
+        if hy >= 0.1 * (u_max - u_min):
+            raise ValueError(f"hysteresis {hy} V is implausibly large (>= 10 % of the command range)")
+        object.__setattr__(self, "hysteresis", hy)
 
 
 @dataclass(frozen=True, eq=False)
@@ -259,12 +279,29 @@ class SensorParams(_ParamsMixin):
     p_min, p_max : float, kPa (gauge)
         Measuring range; readings are clipped to it. The range reaches a little
         below 0 so that noise on a vented chamber is not rectified into a bias.
+    offset_max : float, kPa
+        Half-width of the sensor's zero error at the time of a run (its accuracy class):
+        each run and zone draws an offset uniformly in ``[-offset_max, offset_max]``
+        (a rectangular distribution, as for a tolerance with nothing else known).
+    span_max : float
+        Half-width of the relative span (gain) error, drawn in the same way: the reading
+        is ``(1 + span) p + offset``.
+    drift_max : float, kPa/s
+        Half-width of the slow zero drift during a run (warm-up, thermal zero shift): the
+        offset moves at a rate drawn uniformly in ``[-drift_max, drift_max]``.
+
+    The three errors of a run are drawn from the run's noise seed (a stream of their own,
+    :func:`mimo_cmp.plants.actuators.sensor_errors`), so controllers compared on the same
+    seed see the same sensor.
     """
 
     noise_std: float = field(default_factory=functools.partial(_calibrated, "sensor", "noise_std"))
     adc_bits: int = field(default_factory=functools.partial(_calibrated, "sensor", "adc_bits"))
     p_min: float = field(default_factory=functools.partial(_calibrated, "sensor", "p_min"))
     p_max: float = field(default_factory=functools.partial(_calibrated, "sensor", "p_max"))
+    offset_max: float = field(default_factory=functools.partial(_calibrated, "sensor", "offset_max"))
+    span_max: float = field(default_factory=functools.partial(_calibrated, "sensor", "span_max"))
+    drift_max: float = field(default_factory=functools.partial(_calibrated, "sensor", "drift_max"))
 
     def __post_init__(self):
         object.__setattr__(self, "noise_std", _as_scalar("noise_std", self.noise_std, nonnegative=True))
@@ -275,6 +312,16 @@ class SensorParams(_ParamsMixin):
             raise ValueError(f"sensor range must have p_min < p_max, got [{p_min}, {p_max}] kPa")
         object.__setattr__(self, "p_min", p_min)
         object.__setattr__(self, "p_max", p_max)
+        object.__setattr__(self, "offset_max", _as_scalar("offset_max", self.offset_max, nonnegative=True))
+        span = validation.real("span_max", self.span_max, lo=0.0, hi=0.05)
+        object.__setattr__(self, "span_max", span)
+        object.__setattr__(self, "drift_max", _as_scalar("drift_max", self.drift_max, nonnegative=True))
+
+    @property
+    def ideal(self) -> bool:
+        """No noise, no quantisation, no offset, span error or drift (the reading is the pressure)."""
+        return (self.noise_std == 0 and self.adc_bits == 0 and self.offset_max == 0 and self.span_max == 0
+                and self.drift_max == 0)
 
 
 @dataclass(frozen=True, eq=False)
