@@ -1,17 +1,27 @@
-"""Calibration of the default head to the targets of PLANT.md.
+"""Calibration of the default head to the targets of PLANT.md and of issue 11.
 
 What is fitted, and to what (everything else is a documented assumption,
-:data:`~mimo_cmp.plants.params.HEAD_ASSUMPTIONS`):
+:data:`~mimo_cmp.plants.params.HEAD_ASSUMPTIONS` and ``docs/model.md``):
 
 * the flow resistances ``R_i``: so that the paper's protocol and the paper's
   identification method return ``T_i`` = 0.30, 0.26, 0.24, 0.16 s (inner loop,
   a multiplicative fixed-point iteration: ``T`` is nearly proportional to ``R``);
 * the valve lag ``valve_tau`` (bounded to 0.033-0.1 s: the paper's "0.1 s
-  response time" read as the 95 % ... 63 % time) and the fill/vent limit,
-  written as a factor ``c`` on the initial slope of a 20 kPa open-loop step
-  (``fill_max_i = c * 20 kPa / T_i * V_i / p_atm``, bounded to ``c >= 1`` so that
-  the Fig. 9 step stays first order): so that the paper's PI reproduces the
-  response times of Table 1 (outer loop, least squares on log response times).
+  response time" read as the 95 % ... 63 % time), the fill/vent limit, written as a
+  factor ``c`` on the initial slope of a 20 kPa open-loop step
+  (``fill_max_i = c * 20 kPa / T_i * V_i / p_atm``, bounded to ``0.6 <= c <= 2``; the
+  Fig. 9 target checks that the 20 kPa step stays first order), and the valves' hysteresis (bounded to
+  0-0.05 V, i.e. 0-0.5 % of the command range, the "0.5 % F.S. or less" of
+  proportional regulator datasheets): so that the paper's PI reproduces the *mean* over
+  :data:`~mimo_cmp.reproduction.N_SEEDS` repetitions of each response time of Table 1
+  (outer loop: least squares on the log response times plus their worst row);
+* the sensors' zero-error half-width ``offset_max`` (bounded to 0.25 kPa, the
+  "+-0.25 % FS" class of a 100 kPa transducer): so that the steady-state errors of the
+  *true* pressure over the 8 rows and the repetitions match the paper's eight values as a
+  distribution (least Kolmogorov-Smirnov distance on a grid). The loop regulates the
+  reading, so the error of the reading stays near 0 (``docs/model.md`` shows why no realistic
+  valve or drift can change that without breaking Table 1's response times); what differs
+  from the set value is the true pressure, by the sensor's error.
 
 :func:`evaluate` computes every target row; the ``calibration`` study runs
 :func:`fit` and then :func:`evaluate`, and writes the result as TOML.
@@ -42,7 +52,13 @@ K_TOL = 0.03
 FIG9_R2_MIN = 0.99
 COUPLING_RATIO_MIN = 5.0
 VALVE_TAU_BOUNDS = (0.033, 0.1)
-FILL_FACTOR_BOUNDS = (1.0, 2.0)
+#: ``c < 1`` clips the initial slope of the 20 kPa step of Fig. 9 a little; its first-order fit (R^2 >= 0.99,
+#: a target) decides whether that is still a first-order step (measured: R^2 0.9956 at c = 0.6)
+FILL_FACTOR_BOUNDS = (0.6, 2.0)
+#: V: 0 to 0.5 % of the 10 V command range (proportional regulators: "hysteresis 0.5 % F.S. or less")
+HYSTERESIS_BOUNDS = (0.0, 0.05)
+#: kPa: the grid of the sensors' zero-error half-width (up to the +-0.25 % FS class of a 100 kPa sensor)
+OFFSET_GRID = tuple(np.round(np.arange(0.06, 0.2501, 0.01), 4))
 
 
 @dataclass(frozen=True)
@@ -76,32 +92,64 @@ def fit_resistances(plant: Plant, *, seed=0, tol=0.002, max_iter=8):
     return plant, T
 
 
+def table1_seeds(seed=0):
+    """The repetitions of Table 1 that the fit and the targets use: ``seed, ..., seed + N_SEEDS - 1``."""
+    from mimo_cmp.reproduction import N_SEEDS
+
+    return list(range(int(seed), int(seed) + N_SEEDS))
+
+
 def table1_response_times(plant: Plant, *, seed=0):
-    """Simulated Table 1 response times, s, shape (8,)."""
-    from mimo_cmp.reproduction import compute
+    """Simulated Table 1 response times, mean over the repetitions :func:`table1_seeds`, s, shape (8,)."""
+    from mimo_cmp.reproduction import simulate_over_seeds, summarize_over_seeds
 
-    table, _ = compute(plant, seed=seed)
-    return table["sim_response_s"].to_numpy()
+    return summarize_over_seeds(simulate_over_seeds(plant, seeds=table1_seeds(seed))[0])["sim_response_mean_s"].to_numpy()
 
 
-def _objective_plant(base: Plant, valve_tau, c, seed):
+def _objective_plant(base: Plant, valve_tau, c, hysteresis, seed, resistance=None):
     head = with_fill_factor(base.head.replace(valve_tau=np.full(4, valve_tau)), c)
-    plant, _ = fit_resistances(base.replace(head=head), seed=seed)
+    if resistance is not None:  # warm start: the resistances fitted for a nearby point
+        head = head.replace(resistance=resistance)
+    plant = base.replace(head=head, actuator=base.actuator.replace(hysteresis=hysteresis))
+    plant, _ = fit_resistances(plant, seed=seed)
     return plant
 
 
-def fit(base: Plant | None = None, *, seed=0, grid=(5, 3), refine=20, progress=None):
-    """Fit ``R``, ``valve_tau`` and the fill factor (see the module docstring).
+def fit_sensor_offset(plant: Plant, *, seed=0, grid=OFFSET_GRID, progress=None):
+    """``offset_max`` (kPa) on ``grid`` whose true-pressure Table 1 errors are closest to the paper's (KS distance).
+
+    Returns the plant with the best value and a list of ``{offset_max, ks, median, ...}`` per grid point.
+    """
+    from mimo_cmp.reproduction import simulate_over_seeds, sse_distribution
+
+    out = []
+    for i, a in enumerate(grid):
+        trial = plant.replace(sensor=plant.sensor.replace(offset_max=float(a)))
+        d = sse_distribution(simulate_over_seeds(trial, seeds=table1_seeds(seed))[0]["sse_true_psi"])
+        out.append({"offset_max_kpa": float(a), **{k: d[k] for k in ("ks", "median", "q10", "q90", "coverage",
+                                                                       "median_factor", "ok")}})
+        if progress is not None:
+            progress(i + 1, len(grid), "sensor offset grid")
+    # least KS distance among the points that meet the target; ties: the median closest to the paper's
+    cand = [r for r in out if r["ok"]] or out
+    best = min(cand, key=lambda r: (round(r["ks"], 6), abs(np.log(r["median"] / np.median(
+        [row[1] for row in paper.TABLE1])))))
+    return plant.replace(sensor=plant.sensor.replace(offset_max=best["offset_max_kpa"])), out
+
+
+def fit(base: Plant | None = None, *, seed=0, grid=(3, 3, 3), refine=30, progress=None):
+    """Fit ``R``, ``valve_tau``, the fill factor, the hysteresis and the sensor offset (see the module docstring).
 
     Parameters
     ----------
     base : Plant, optional
         Starting point; default: the documented assumptions
-        :data:`~mimo_cmp.plants.params.HEAD_ASSUMPTIONS` with the calibrated actuator and sensor.
+        :data:`~mimo_cmp.plants.params.HEAD_ASSUMPTIONS` with the shipped actuator and sensor.
     seed : int
-        Noise seed of every experiment (common random numbers).
-    grid : (int, int)
-        Coarse grid over (valve_tau, c) before the local refinement.
+        Noise seed of the identification experiments and first repetition of Table 1
+        (common random numbers: every evaluation sees the same noise).
+    grid : (int, int, int)
+        Coarse grid over (valve_tau, c, hysteresis) before the local refinement.
     refine : int
         Nelder-Mead function evaluations after the grid (0: none).
     progress : callable, optional
@@ -118,36 +166,47 @@ def fit(base: Plant | None = None, *, seed=0, grid=(5, 3), refine=20, progress=N
 
     base = Plant(head=HeadParams(**HEAD_ASSUMPTIONS)) if base is None else base
     paper_rt = np.array([row[2] for row in paper.TABLE1])
+    bounds = [VALVE_TAU_BOUNDS, FILL_FACTOR_BOUNDS, HYSTERESIS_BOUNDS]
     evals = []
 
+    def clipped(v):
+        return [float(np.clip(x, *b)) for x, b in zip(v, bounds)]
+
+    warm = {}
+
     def cost(v):
-        vt = float(np.clip(v[0], *VALVE_TAU_BOUNDS))
-        c = float(np.clip(v[1], *FILL_FACTOR_BOUNDS))
-        plant = _objective_plant(base, vt, c, seed)
+        vt, c, hy = clipped(v)
+        # the fixed point for R starts from the last fit (T moves little with vt, c and hy): 1-2 iterations
+        plant = _objective_plant(base, vt, c, hy, seed, warm.get("R"))
+        warm["R"] = plant.head.resistance
         rt = table1_response_times(plant, seed=seed)
-        j = float(np.mean(np.log(np.where(np.isfinite(rt), rt, 10.0) / paper_rt) ** 2))
-        evals.append({"valve_tau": vt, "fill_factor": c, "cost": j, "max_rel_err": float(np.max(np.abs(rt / paper_rt - 1)))})
+        lr = np.log(np.where(np.isfinite(rt), rt, 10.0) / paper_rt)
+        # least squares on the log response times, plus the worst row (the target is every row within 10 %)
+        j = float(np.mean(lr ** 2) + np.max(lr ** 2))
+        evals.append({"valve_tau": vt, "fill_factor": c, "hysteresis_v": hy, "cost": j,
+                      "max_rel_err": float(np.max(np.abs(rt / paper_rt - 1)))})
         if progress is not None:
             progress(len(evals), n_total, "calibration evaluations")
         return j
 
-    vts = np.linspace(*VALVE_TAU_BOUNDS, grid[0])
-    cs = np.linspace(*FILL_FACTOR_BOUNDS, grid[1])
-    n_total = len(vts) * len(cs) + refine
-    best = min(((cost((vt, c)), vt, c) for vt in vts for c in cs))
+    axes = [np.linspace(*b, n) for b, n in zip(bounds, grid)]
+    n_total = int(np.prod(grid)) + refine
+    best = min((cost(p), *p) for p in
+               ((vt, c, hy) for vt in axes[0] for c in axes[1] for hy in axes[2]))
     x = np.array(best[1:])
     if refine:
-        step = np.array([(VALVE_TAU_BOUNDS[1] - VALVE_TAU_BOUNDS[0]) / (grid[0] - 1) / 2,
-                         (FILL_FACTOR_BOUNDS[1] - FILL_FACTOR_BOUNDS[0]) / max(grid[1] - 1, 1) / 2])
-        simplex = np.array([x, x + [step[0], 0], x + [0, step[1]]])
-        r = optimize.minimize(cost, x, method="Nelder-Mead",
-                              bounds=[VALVE_TAU_BOUNDS, FILL_FACTOR_BOUNDS],
+        step = np.array([(b[1] - b[0]) / max(n - 1, 1) / 2 for b, n in zip(bounds, grid)])
+        simplex = np.array([x] + [x + np.eye(3)[i] * step[i] for i in range(3)])
+        r = optimize.minimize(cost, x, method="Nelder-Mead", bounds=bounds,
                               options={"maxfev": refine, "initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-6})
         x = r.x if r.fun <= best[0] else x
-    vt, c = float(np.clip(x[0], *VALVE_TAU_BOUNDS)), float(np.clip(x[1], *FILL_FACTOR_BOUNDS))
-    plant = _objective_plant(base, vt, c, seed)
+    vt, c, hy = clipped(x)
+    plant = _objective_plant(base, vt, c, hy, seed, warm.get("R"))
+    plant, offsets = fit_sensor_offset(plant, seed=seed, progress=progress)
     best_eval = min(evals, key=lambda e: e["cost"])
-    return plant, {"valve_tau_s": vt, "fill_factor": c, "evaluations": evals, "best": best_eval, "seed": seed}
+    return plant, {"valve_tau_s": vt, "fill_factor": c, "hysteresis_v": hy,
+                   "offset_max_kpa": float(plant.sensor.offset_max), "evaluations": evals, "offset_grid": offsets,
+                   "best": best_eval, "seed": seed, "table1_seeds": table1_seeds(seed)}
 
 
 # --- the targets --------------------------------------------------------------------------
@@ -160,8 +219,9 @@ def _closed_loop_step(plant, set_after_psi, set_before_psi=(0, 0, 0, 0), *, seed
 def coupling_experiments(plant: Plant, *, seed=0):
     """Neighbour peaks (psi, true pressure) of the paper's Figs. 4-6 experiments, closed loop with the paper's PI.
 
-    Returns a dict with, for each experiment, the peak deviation of each
-    neighbour from its set pressure, and its deviation at the end.
+    Returns a dict with, for each experiment, the peak deviation of each neighbour from its
+    pressure before the step, and its deviation at the end (true pressures: the coupling the wall
+    causes, not the sensor's constant error).
     """
     pre = paper.PREINFLATE_PSI
     cases = {
@@ -175,7 +235,7 @@ def coupling_experiments(plant: Plant, *, seed=0):
     out = {}
     for name, (after, before, neigh) in cases.items():
         res = _closed_loop_step(plant, after, before, seed=seed)
-        dev = kpa_to_psi(res.p - res.r)  # true pressure: the peaks, not the sensor noise
+        dev = kpa_to_psi(res.p - res.p[0])  # true pressure: the peaks, not the sensor's noise and error
         out[name] = {z: (float(np.max(np.abs(dev[:, z - 1]))), float(np.abs(np.mean(dev[-50:, z - 1]))))
                      for z in neigh}
     return out
@@ -192,7 +252,14 @@ def open_loop_settling(plant: Plant, *, seed=0, band=0.02):
 
 def evaluate(plant: Plant, *, seed=0):
     """Every calibration target of PLANT.md as a :class:`Row` (paper, simulated, tolerance, ok)."""
-    from mimo_cmp.reproduction import RESPONSE_TOLERANCE, compute
+    from mimo_cmp.reproduction import (
+        N_ROWS,
+        RESPONSE_MEAN_TOLERANCE,
+        SSE_COVERAGE_MIN,
+        SSE_MEDIAN_FACTOR,
+        compute_over_seeds,
+        sse_distribution,
+    )
 
     rows = []
     K, T, fits = identify(plant, seed=seed)
@@ -229,14 +296,26 @@ def evaluate(plant: Plant, *, seed=0):
     rows.append(Row("Fig. 6: pre-inflated neighbour peak reduction", f">= {COUPLING_RATIO_MIN:g}x (assumption)",
                     "x".join(f"{r:.1f}" for r in ratios) + " (z1->z2, z3->z2, z3->z4)", f">= {COUPLING_RATIO_MIN:g}x",
                     bool(min(ratios) >= COUPLING_RATIO_MIN), min(ratios)))
-    table, _ = compute(plant, seed=seed)
-    for _, r in table.iterrows():
-        rows.append(Row(f"Table 1 response time at {r.set_psi:g} psi, s", f"{r.paper_response_s:g}",
-                        f"{r.sim_response_s:.3f} ({r.response_rel_err:+.1%})", f"+-{RESPONSE_TOLERANCE:.0%}",
-                        bool(r.response_ok), r.sim_response_s))
-    for _, r in table.iterrows():
-        rows.append(Row(f"Table 1 steady-state error at {r.set_psi:g} psi, psi", f"{r.paper_sse_psi:g}",
-                        f"{r.sim_sse_psi:.4f}", f"< {paper.SSE_SPEC_PSI:g}", bool(r.sse_ok), r.sim_sse_psi))
+    summ, long, _ = compute_over_seeds(plant, seeds=table1_seeds(seed))
+    n_rep = len(table1_seeds(seed))
+    for _, r in summ.iterrows():
+        rows.append(Row(f"Table 1 response time at {r.set_psi:g} psi, mean over {n_rep} seeds (min-max), s",
+                        f"{r.paper_response_s:g}",
+                        f"{r.sim_response_mean_s:.3f} ({r.response_rel_err:+.1%}; {r.sim_response_min_s:.2f}-"
+                        f"{r.sim_response_max_s:.2f})", f"+-{RESPONSE_MEAN_TOLERANCE:.0%}", bool(r.response_ok),
+                        r.sim_response_mean_s))
+    d = sse_distribution(long["sse_true_psi"])
+    rows.append(Row(f"Table 1 steady-state error, true pressure, {N_ROWS} rows x {n_rep} seeds: median (10-90 %), psi",
+                    f"{d['paper_median']:.4f} ({d['paper_min']:.4f}-{d['paper_max']:.4f})",
+                    f"{d['median']:.4f} ({d['q10']:.4f}-{d['q90']:.4f}); x{d['median_factor']:.2f}, covers "
+                    f"{d['coverage']:.0%}, KS {d['ks']:.2f}, {d['share_above_spec']:.0%} >= 0.02",
+                    f"median within x{SSE_MEDIAN_FACTOR:g}, 10-90 % covers >= {SSE_COVERAGE_MIN:.0%} of the paper's "
+                    "range", d["ok"], d["median"]))
+    m = sse_distribution(long["sse_psi"])
+    rows.append(Row(f"Table 1 steady-state error of the reading, {N_ROWS} rows x {n_rep} seeds: max, psi",
+                    f"< {paper.SSE_SPEC_PSI:g}", f"{m['max']:.4f} (median {m['median']:.5f}: the loop regulates "
+                    "the reading)", f"< {paper.SSE_SPEC_PSI:g} on every run", bool(m["max"] < paper.SSE_SPEC_PSI),
+                    m["max"]))
     return rows
 
 

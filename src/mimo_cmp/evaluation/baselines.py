@@ -20,7 +20,7 @@ from mimo_cmp.plants.actuators import Valve, measure, saturate_command, sensor_e
 from mimo_cmp.plants.head import SL_P, dynamics, prepare, steady_state
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.sim.scenario import Scenario
-from mimo_cmp.sim.simulator import noise_matrix
+from mimo_cmp.sim.simulator import initial_pressures, noise_matrix
 
 STEP_PSI = (0.5, 1.0, 1.5, 2.0)
 DURATION_S = 10.0
@@ -86,7 +86,7 @@ def per_sample_loop(plant: Plant, controller, sc: Scenario, seed: int, integrate
     ref = sc.reference()
     noise = noise_matrix([seed], n, sen.noise_std)[:, 0, :]
     offset0, span, drift = (a[0] for a in sensor_errors([seed], sen))
-    x, u0 = steady_state(sc.p0, plant.head)
+    x, u0 = steady_state(initial_pressures(sc.p0, offset0, span), plant.head)
     u0_da = saturate_command(u0, act)
     controller.reset(y0=x[SL_P].copy(), u0=u0_da.copy())
     valve = Valve(act)
@@ -105,7 +105,8 @@ def per_sample_loop(plant: Plant, controller, sc: Scenario, seed: int, integrate
 
 def replay(plant: Plant, sc: Scenario, u_valve, integrate):
     """Open loop: the plant driven by a recorded valve command sequence ``(n, 4)``; pressures ``(n, 4)``."""
-    x, _ = steady_state(sc.p0, plant.head)
+    offset0, span, _ = (a[0] for a in sensor_errors([sc.seed], plant.sensor))
+    x, _ = steady_state(initial_pressures(sc.p0, offset0, span), plant.head)
     p_rec = np.empty((len(u_valve), 4))
     for k, u in enumerate(u_valve):
         p_rec[k] = x[SL_P]

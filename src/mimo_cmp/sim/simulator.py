@@ -52,7 +52,7 @@ from mimo_cmp.sim.events import EventSchedule
 from mimo_cmp.sim.result import SimResult
 from mimo_cmp.sim.scenario import Scenario
 
-__all__ = ["simulate", "rk4", "noise_matrix", "ENGINES"]
+__all__ = ["simulate", "rk4", "noise_matrix", "initial_pressures", "ENGINES"]
 
 #: what ``simulate(engine=...)`` accepts
 ENGINES = ("auto", "compiled", "numpy")
@@ -67,6 +67,18 @@ def _as_list(v, kind):
             raise ValueError("an empty batch cannot be simulated")
         return v, True
     raise TypeError(f"expected a {kind.__name__} or a sequence of them, got {type(v).__name__}")
+
+
+def initial_pressures(p0, offset0, span):
+    """True chamber pressures at t = 0 for the scenarios' ``p0`` (kPa), given the runs' sensor errors.
+
+    A chamber with ``p0 > 0`` has been held at ``p0`` *as its sensor reads it* (the bumpless start of a
+    loop that regulates the reading), so it truly holds ``(p0 - offset) / (1 + span)``; a chamber at
+    ``p0 = 0`` is vented (its valve at 0 V) and truly at 0 whatever its sensor says. Without sensor
+    errors this is ``p0``.
+    """
+    p0 = np.asarray(p0, dtype=float)
+    return np.where(p0 > 0, np.maximum((p0 - offset0) / (1.0 + span), 0.0), p0)
 
 
 def _describe_all(scenarios):
@@ -175,12 +187,12 @@ def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = 2, de
     refs = {}  # a batch often repeats one scenario object: its schedule is evaluated once
     ref = np.stack([refs[id(sc)] if id(sc) in refs else refs.setdefault(id(sc), sc.reference(t))
                     for sc in scenarios], axis=1)  # (n, B, 4)
-    x, u0 = steady_state(np.stack([sc.p0 for sc in scenarios]), prepare(heads))
     noise = noise_matrix(seed_list, n, sen.noise_std)
     if sen.offset_max or sen.span_max or sen.drift_max:
         offset0, span, drift = sensor_errors(seed_list, sen)
     else:
         offset0 = span = drift = np.zeros((B, 4))
+    x, u0 = steady_state(initial_pressures(np.stack([sc.p0 for sc in scenarios]), offset0, span), prepare(heads))
     ev = EventSchedule.build([sc.events for sc in scenarios], t, scenario.dt)
     u0_da = saturate_command(u0, act)
     eng = make_engine(EngineSetup(heads=heads, act=act, sen=sen, x0=x, u0=u0_da, noise=noise, offset0=offset0,

@@ -1,12 +1,15 @@
-"""Benchmark: wall time of the batched simulator against per-sample ODE solvers.
+"""Benchmark: wall time of the simulator (compiled engine and NumPy fallback) against per-sample ODE solvers.
 
 The closed loop is the same in every case: all four zones stepped from 0 to
 (0.5, 1.0, 1.5, 2.0) psi, 10 s at dt = 10 ms, the paper's PI (Table 2), the
-default plant with sensor noise, D/A quantisation and the valve dead band.
-What changes is how the plant is integrated between two samples:
+default plant with sensor noise and errors, D/A quantisation and the valves'
+resolution and hysteresis. What changes is how the plant is integrated between two samples:
 
-* ``simulate``: fixed-step RK4 (``n_substeps`` per sample), vectorised over
-  a batch of runs (one call for 1000 perturbed plants);
+* ``simulate``: fixed-step RK4 (``n_substeps`` per sample) in the compiled engine
+  (:mod:`mimo_cmp.sim.engine`: C generated from the same equations, one call per sample for
+  the whole batch), one run and a batch of 1000 perturbed plants in one call;
+* ``simulate, NumPy engine``: the same, evaluated with NumPy (the fallback where no compiler
+  is available, ``MIMO_CMP_NO_COMPILE=1``);
 * ``solve_ivp``: :func:`scipy.integrate.solve_ivp` (RK45, rtol 1e-6,
   atol 1e-8) over each ``[t_k, t_k + dt]``, one run at a time;
 * ``python-control``: :func:`control.input_output_response` on a
@@ -15,8 +18,10 @@ What changes is how the plant is integrated between two samples:
 
 The slow baselines may be run on a shorter horizon and scaled to 10 s, and
 the 1000-run baselines are extrapolated from one run; the table says so in
-its ``notes``. Timings are machine dependent: this is a benchmark, not a
-test, and nothing asserts on them.
+its ``notes``. Timings are machine dependent (the load average and CPU times go into the
+manifest): this is a benchmark, not a test, and nothing asserts on them. The acceptance
+figures of issue 11 are ratios in the same run (python-control / one simulate run >= 50) and
+the batch wall time (< 2 s); ``benchmark_acceptance`` lists them with the load.
 """
 
 from __future__ import annotations
@@ -34,7 +39,6 @@ from mimo_cmp.evaluation.baselines import (
     REFERENCE_SOLVER,
     SOLVER,
     STEP_PSI,
-    best_of,
     control_integrator,
     load_average,
     per_sample_loop,
@@ -62,6 +66,9 @@ def add_arguments(parser) -> None:
 
 
 def run(ctx, args) -> None:
+    import os
+    import time
+
     quick = ctx.quick
     n_batch = args.batch if args.batch is not None else (50 if quick else 1000)
     if n_batch < 1:
@@ -83,13 +90,29 @@ def run(ctx, args) -> None:
     sc = scenario(seed=ctx.seed)
     plants = perturbed_plants(plant, n_batch, ctx.seed)
     seeds = [ctx.seed + i for i in range(n_batch)]
+    load_start = load_average()
 
-    # (a) one run
+    def timed(fn, k):
+        best, best_cpu, out = np.inf, np.inf, None
+        for _ in range(max(1, k)):
+            t0, c0 = time.perf_counter(), time.process_time()
+            out = fn()
+            best = min(best, time.perf_counter() - t0)
+            best_cpu = min(best_cpu, time.process_time() - c0)
+        return best, best_cpu, out
+
+    # (a) one run, compiled engine (the default where a compiler exists)
     ctx.log(f"(a) simulate, one {DURATION_S:g} s run, best of {repeats}")
-    t_single, res = best_of(lambda: simulate(plant, controller, sc, seeds=ctx.seed, n_substeps=n_sub), repeats)
+    t_single, c_single, res = timed(lambda: simulate(plant, controller, sc, seeds=ctx.seed, n_substeps=n_sub), repeats)
+    engine = res.meta["engine"]
+    ctx.log(f"    engine: {engine['mode']}" + (f" ({engine.get('reason')})" if engine.get("reason") else ""))
+    # (a') one run, NumPy engine
+    ctx.log(f"(a') simulate, NumPy engine, one {DURATION_S:g} s run, best of {repeats}")
+    t_np, c_np, res_np = timed(lambda: simulate(plant, controller, sc, seeds=ctx.seed, n_substeps=n_sub,
+                                                engine="numpy"), repeats)
     # (b) a batch in one call
     ctx.log(f"(b) simulate, batch of {n_batch} perturbed plants in one call")
-    t_batch, res_b = best_of(lambda: simulate(plants, controller, sc, seeds=seeds, n_substeps=n_sub), 1)
+    t_batch, c_batch, res_b = timed(lambda: simulate(plants, controller, sc, seeds=seeds, n_substeps=n_sub), 1)
     # (the batch is timed once: it is long enough not to need repeats)
     if not np.all(np.isfinite(res_b.p)):
         raise FloatingPointError("non-finite pressures in the batch")
@@ -97,21 +120,23 @@ def run(ctx, args) -> None:
     # (c) solve_ivp per sample
     ctx.log(f"(c) solve_ivp per sample, {h_ivp:g} s")
     sc_ivp = scenario(duration=h_ivp, seed=ctx.seed)
-    t_ivp_h, (p_ivp, uv_ivp) = best_of(
+    t_ivp_h, _, (p_ivp, uv_ivp) = timed(
         lambda: per_sample_loop(plant, controller, sc_ivp, ctx.seed, solve_ivp_integrator(plant.head)), repeats)
     t_ivp = t_ivp_h * DURATION_S / h_ivp
     # (d) python-control per sample
     ctx.log(f"(d) python-control input_output_response per sample, {h_ctl:g} s")
     sc_ctl = scenario(duration=h_ctl, seed=ctx.seed)
-    t_ctl_h, (p_ctl, _) = best_of(
+    t_ctl_h, _, (p_ctl, _) = timed(
         lambda: per_sample_loop(plant, controller, sc_ctl, ctx.seed, control_integrator(plant.head)), 1)
     t_ctl = t_ctl_h * DURATION_S / h_ctl
+    load_end = load_average()
 
     # accuracy: same noise seed, same closed loop, different integrators
     n_ivp, n_ctl = p_ivp.shape[0], p_ctl.shape[0]
     dp_sim_ivp = float(np.max(np.abs(res.p[:n_ivp] - p_ivp)))
     dp_ivp_ctl = float(np.max(np.abs(p_ivp[: min(n_ivp, n_ctl)] - p_ctl[: min(n_ivp, n_ctl)])))
     dp_sim_ctl = float(np.max(np.abs(res.p[:n_ctl] - p_ctl)))
+    dp_engines = float(np.max(np.abs(res.p - res_np.p)))
     # where the two closed loops part: a reading that falls on the other side of an
     # A/D step, or a command change on the other side of the valve dead band
     differ = np.any(res.u_valve[:n_ivp] != uv_ivp, axis=1)
@@ -132,19 +157,24 @@ def run(ctx, args) -> None:
                 "(the step transient is in that part: overestimates)")
 
     rows = [
-        ("simulate, one run", t_single, 1.0, 1, f"RK4 x{n_sub}/sample; best of {repeats}"),
-        (f"simulate, batch of {n_batch} (one call)", t_batch, 1.0, n_batch,
-         f"perturbed plants, distinct noise seeds; one repeat; {1e3 * t_batch / n_batch:.3g} ms per run"),
-        ("solve_ivp per sample, one run", t_ivp, t_ivp / t_single, 1,
+        ("simulate, one run", t_single, 1.0, 1, c_single,
+         f"{engine['mode']} engine, RK4 x{n_sub}/sample; best of {repeats}; {1e6 * t_single / sc.n_steps:.3g} us "
+         "per sample incl. the controller"),
+        ("simulate, NumPy engine, one run", t_np, t_np / t_single, 1, c_np,
+         f"the fallback (MIMO_CMP_NO_COMPILE=1); best of {repeats}"),
+        (f"simulate, batch of {n_batch} (one call)", t_batch, 1.0, n_batch, c_batch,
+         f"{res_b.meta['engine']['mode']} engine; perturbed plants, distinct noise seeds; one repeat; "
+         f"{1e3 * t_batch / n_batch:.3g} ms per run"),
+        ("solve_ivp per sample, one run", t_ivp, t_ivp / t_single, 1, float("nan"),
          f"RK45 rtol 1e-6 atol 1e-8 over each [t_k, t_k+dt]; best of {repeats}" + scaled(h_ivp)),
-        ("python-control per sample, one run", t_ctl, t_ctl / t_single, 1,
+        ("python-control per sample, one run", t_ctl, t_ctl / t_single, 1, float("nan"),
          "input_output_response on NonlinearIOSystem, RK45 rtol 1e-6 atol 1e-8; one repeat" + scaled(h_ctl)),
-        (f"solve_ivp per sample, {n_batch} runs", t_ivp * n_batch, t_ivp * n_batch / t_batch, n_batch,
+        (f"solve_ivp per sample, {n_batch} runs", t_ivp * n_batch, t_ivp * n_batch / t_batch, n_batch, float("nan"),
          f"extrapolated: one-run time x {n_batch}"),
         (f"python-control per sample, {n_batch} runs", t_ctl * n_batch, t_ctl * n_batch / t_batch, n_batch,
-         f"extrapolated: one-run time x {n_batch}"),
+         float("nan"), f"extrapolated: one-run time x {n_batch}"),
     ]
-    table = pd.DataFrame(rows, columns=["case", "wall_time_s", "ratio_to_simulate", "runs", "notes"])
+    table = pd.DataFrame(rows, columns=["case", "wall_time_s", "ratio_to_simulate", "runs", "cpu_time_s", "notes"])
     ctx.write_table("benchmark", table,
                     title=f"Wall time of a {DURATION_S:g} s closed-loop run (ratio = baseline / simulate, "
                           "same number of runs)")
@@ -152,6 +182,7 @@ def run(ctx, args) -> None:
         ("simulate vs solve_ivp, same valve commands (open-loop replay)", dp_replay, h_ivp),
         ("simulate vs reference DOP853 1e-12, same valve commands", dp_sim_ref, h_ivp),
         ("solve_ivp RK45 1e-6 vs reference DOP853 1e-12, same valve commands", dp_ivp_ref, h_ivp),
+        ("simulate compiled vs NumPy engine, closed loop", dp_engines, DURATION_S),
         ("simulate vs solve_ivp, closed loop", dp_sim_ivp, h_ivp),
         ("simulate vs python-control, closed loop", dp_sim_ctl, h_ctl),
         ("solve_ivp vs python-control, closed loop", dp_ivp_ctl, min(h_ivp, h_ctl)),
@@ -164,6 +195,19 @@ def run(ctx, args) -> None:
                 "different command; the open-loop replay isolates the integrator\n")
     ctx.write_table("benchmark_accuracy", acc, floatfmt="{:.3g}",
                     title="Max |p difference| of the true pressures, same noise seed (kPa)")
+    ratio_ctl = t_ctl / t_single
+    accept = pd.DataFrame([
+        ("one 10 s run: python-control / simulate, same run", ratio_ctl, ">= 50", bool(ratio_ctl >= 50)),
+        (f"batch of {n_batch} runs, wall time, s", t_batch, "< 2 s" if n_batch == 1000 else "(1000 runs: < 2 s)",
+         bool(t_batch < 2.0) if n_batch == 1000 else None),
+        (f"batch of {n_batch} runs, CPU time of this process, s", c_batch, "(reported)", None),
+        ("open-loop error against DOP853 1e-12, kPa", dp_sim_ref, "<= 0.005", bool(dp_sim_ref <= 0.005)),
+        ("load average (1 min) at start / end, on this many processors",
+         float("nan") if load_start is None else load_start,
+         f"end {load_end if load_end is None else round(load_end, 2)}, {os.cpu_count()} processors", None),
+    ], columns=["figure", "value", "target", "met"])
+    ctx.write_table("benchmark_acceptance", accept, floatfmt="{:.4g}",
+                    title="Issue 11 acceptance figures (ratios in the same run; wall times depend on the load)")
 
     ctx.record(
         scenario=sc.to_dict(),
@@ -171,6 +215,8 @@ def run(ctx, args) -> None:
         controller=controller.describe(),
         plant=plant.to_dict(),
         n_substeps=n_sub,
+        engine=engine,
+        engine_batch=res_b.meta["engine"],
         batch_runs=n_batch,
         perturbation={"distribution": "uniform factor 1 +- rel, independent per array entry",
                       "sampler": f"mimo_cmp.evaluation.perturb.perturbed_heads(seed={ctx.seed})",
@@ -180,13 +226,16 @@ def run(ctx, args) -> None:
         baseline_solver=SOLVER,
         baseline_horizon_s={"solve_ivp": h_ivp, "python_control": h_ctl},
         repeats_best_of=repeats,
-        wall_time_s={"simulate_single": t_single, "simulate_batch": t_batch,
+        wall_time_s={"simulate_single": t_single, "simulate_single_numpy": t_np, "simulate_batch": t_batch,
                      "solve_ivp_single_measured": t_ivp_h, "python_control_single_measured": t_ctl_h},
+        cpu_time_s={"simulate_single": c_single, "simulate_single_numpy": c_np, "simulate_batch": c_batch},
+        ratio_python_control_to_simulate=ratio_ctl,
         valve_commands_differ={"first_t_s": first_split, "samples": int(differ.sum()), "of": n_ivp},
-        load_average_1min=load_average(),
+        load_average_1min={"start": load_start, "end": load_end}, cpu_count=os.cpu_count(),
         reference_solver=REFERENCE_SOLVER,
         max_abs_dp_kpa={"simulate_vs_solve_ivp_open_loop_replay": dp_replay,
                         "simulate_vs_reference_open_loop_replay": dp_sim_ref,
-                        "solve_ivp_vs_reference_open_loop_replay": dp_ivp_ref, "simulate_vs_solve_ivp": dp_sim_ivp, "simulate_vs_python_control": dp_sim_ctl,
-                        "solve_ivp_vs_python_control": dp_ivp_ctl},
+                        "solve_ivp_vs_reference_open_loop_replay": dp_ivp_ref, "simulate_vs_solve_ivp": dp_sim_ivp,
+                        "simulate_vs_python_control": dp_sim_ctl, "solve_ivp_vs_python_control": dp_ivp_ctl,
+                        "compiled_vs_numpy_engine": dp_engines},
     )

@@ -1,10 +1,11 @@
-"""Calibration of the default head parameters to the targets of PLANT.md.
+"""Calibration of the default head parameters to the targets of PLANT.md and issue 11.
 
 Fits the flow resistances (to the paper's identified time constants), the
-valve lag and the fill/vent limit (to the paper's Table 1 response times),
-starting from the documented assumptions (``plants.params.HEAD_ASSUMPTIONS``); then evaluates
-every target and prints one row per target: ``target, paper, simulated,
-tolerance, ok``. Writes ``calibrated_head.toml``; with ``--install`` it also
+valve lag, the fill/vent limit and the valves' hysteresis (to the mean over 5 noise seeds
+of the paper's Table 1 response times) and the sensors' zero-error half-width (to the
+distribution of Table 1's steady-state errors), starting from the documented assumptions
+(``plants.params.HEAD_ASSUMPTIONS``); then evaluates every target and prints one row per
+target: ``target, paper, simulated, tolerance, ok``. Writes ``calibrated_head.toml``; with ``--install`` it also
 replaces the package's shipped default (``src/mimo_cmp/data/default_head.toml``).
 With ``--evaluate-only`` it skips the fit and evaluates the current default.
 """
@@ -13,6 +14,8 @@ from __future__ import annotations
 
 from importlib import resources
 from pathlib import Path
+
+import numpy as np
 
 from mimo_cmp import calibration
 from mimo_cmp.plants.params import DEFAULT_PARAMS_FILE, Plant
@@ -34,16 +37,19 @@ def run(ctx, args):
         plant = start or Plant.default()
         info = {"fitted": False}
     else:
-        grid, refine = ((3, 2), 4) if ctx.quick else ((5, 3), 20)
-        ctx.log(f"fitting R, valve_tau and the fill factor ({grid[0] * grid[1] + refine} evaluations) ...")
+        grid, refine = ((2, 2, 2), 4) if ctx.quick else ((3, 3, 3), 30)
+        ctx.log(f"fitting R, valve_tau, the fill factor and the hysteresis ({int(np.prod(grid)) + refine} "
+                f"evaluations), then the sensor offset ({len(calibration.OFFSET_GRID)}) ...")
         plant, info = calibration.fit(start, seed=ctx.seed, grid=grid, refine=refine, progress=ctx.progress)
         info["fitted"] = True
-        ctx.log(f"fitted valve_tau = {info['valve_tau_s']:.4f} s, fill factor c = {info['fill_factor']:.3f}")
+        ctx.log(f"fitted valve_tau = {info['valve_tau_s']:.4f} s, fill factor c = {info['fill_factor']:.3f}, "
+                f"hysteresis = {info['hysteresis_v']:.4f} V, sensor offset_max = {info['offset_max_kpa']:.3f} kPa")
     meta = {
         "generated_by": "mimo-cmp run calibration --install" if not args.evaluate_only else "evaluation only",
         "seed": ctx.seed,
-        "fitted": ("resistance (T targets), valve_tau and fill/vent limits (Table 1 response times); "
-                   "all other values are the documented assumptions of HeadParams"),
+        "fitted": ("resistance (T targets); valve_tau, fill/vent limits and actuator hysteresis (Table 1 response "
+                   "times, mean over 5 seeds); sensor offset_max (Table 1 steady-state errors of the true "
+                   "pressure, as a distribution); all other values are the documented assumptions (docs/model.md)"),
     }
     toml_path = ctx.out_dir / "calibrated_head.toml"
     plant.to_toml(toml_path, meta=meta)
@@ -53,10 +59,16 @@ def run(ctx, args):
     ctx.write_table("calibration", table, title="Calibration targets (PLANT.md)")
     n_ok = int(table["ok"].sum())
     ctx.log(f"{n_ok}/{len(table)} targets ok")
-    ctx.record(plant=plant.to_dict(), fit={k: v for k, v in info.items() if k != "evaluations"},
-               evaluations=info.get("evaluations", []), tolerances={
+    from mimo_cmp import reproduction
+
+    ctx.record(plant=plant.to_dict(), fit={k: v for k, v in info.items() if k not in ("evaluations", "offset_grid")},
+               evaluations=info.get("evaluations", []), offset_grid=info.get("offset_grid", []),
+               table1_seeds=calibration.table1_seeds(ctx.seed), tolerances={
                    "T": calibration.T_TOL, "K": calibration.K_TOL, "fig9_r2_min": calibration.FIG9_R2_MIN,
-                   "coupling_ratio_min": calibration.COUPLING_RATIO_MIN})
+                   "coupling_ratio_min": calibration.COUPLING_RATIO_MIN,
+                   "table1_mean_response": reproduction.RESPONSE_MEAN_TOLERANCE,
+                   "sse_median_factor": reproduction.SSE_MEDIAN_FACTOR,
+                   "sse_coverage_min": reproduction.SSE_COVERAGE_MIN})
     if args.install:
         ref = resources.files("mimo_cmp.data").joinpath(DEFAULT_PARAMS_FILE)
         with resources.as_file(ref) as dest:

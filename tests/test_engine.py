@@ -1,0 +1,132 @@
+"""The simulator's engines: the compiled one (generated C) agrees with the NumPy one it is generated from.
+
+The compiled engine evaluates the same expressions in the same order as NumPy (only ``tanh``
+comes from the C library), so open-loop pressures agree to round-off and closed loops agree to the
+noise level (in practice bit for bit, unless a reading falls on the other side of an A/D step).
+Speed is measured by the ``benchmark`` study, never asserted here.
+"""
+
+import numpy as np
+import pytest
+
+from mimo_cmp.controllers.base import Controller, OpenLoop, StepInfo
+from mimo_cmp.controllers.pi import IntegralSeparationPI
+from mimo_cmp.evaluation.baselines import perturbed_plants
+from mimo_cmp.sim import Scenario, simulate
+from mimo_cmp.sim.engine import engine_mode
+from mimo_cmp.sim.events import (
+    Leak,
+    NoiseBurst,
+    PadLoad,
+    SensorBias,
+    SensorDrift,
+    SensorDropout,
+    SensorFreeze,
+    SupplyDrop,
+    SupplyLoss,
+    ValveStick,
+)
+
+pytestmark = pytest.mark.skipif(engine_mode() != "compiled", reason="no C compiler: the NumPy engine runs alone")
+
+FIELDS = ("y", "p", "u", "u_valve")
+
+
+@pytest.fixture(scope="module")
+def step():
+    return Scenario.step_psi(before_psi=[0, 3.5, 0, 0], after_psi=[1.0, 3.5, 0.5, 0], duration=2.0, seed=7)
+
+
+def _both(*args, **kw):
+    return simulate(*args, engine="numpy", **kw), simulate(*args, engine="compiled", **kw)
+
+
+def test_the_engines_are_recorded(default_plant, step):
+    a, b = _both(default_plant, IntegralSeparationPI.paper_table2(), step)
+    assert a.meta["engine"]["mode"] == "numpy" and b.meta["engine"]["mode"] == "compiled"
+    assert b.meta["engine"]["library"].endswith(".so") and b.meta["engine"]["compiler"]
+
+
+def test_open_loop_replay_agrees_to_round_off(default_plant):
+    # random commands slam the valves (flow clip, dead band, hysteresis on both branches)
+    rng = np.random.default_rng(3)
+    t = np.arange(0, 3.0, 0.1)
+    ctrl = OpenLoop(times=t, commands=rng.uniform(0, 4, (t.size, 4)))
+    sc = Scenario(3.0, [0.0], [np.zeros(4)], seed=4)
+    a, b = _both(default_plant, ctrl, sc, record_states=True)
+    # the valves act on the same commands; the states differ by tanh's last bit at most
+    np.testing.assert_array_equal(a.u_valve, b.u_valve)
+    assert np.max(np.abs(a.x - b.x)) < 1e-10
+    assert np.max(np.abs(a.p - b.p)) < 1e-10  # kPa
+
+
+ALL_EVENTS = (Leak(chamber=1, t_start=0.4), PadLoad(t_start=0.5, volume=[1.0, 0.5, 0.3, 0.1], ramp=0.1),
+              SupplyDrop(t_start=0.9, t_end=1.4, fraction=0.2), ValveStick(chamber=2, t_start=0.3, t_end=0.6),
+              SensorFreeze(chamber=3, t_start=1.0, t_end=1.2), SensorDropout(chamber=4, t_start=1.5, t_end=1.6),
+              SensorBias(chamber=4, t_start=0.2, bias=0.3), SensorDrift(chamber=1, t_start=0.2, rate=0.1),
+              NoiseBurst(chamber=2, t_start=1.1, t_end=1.3, factor=4.0), SupplyLoss(t_start=1.7, t_end=1.8))
+
+
+@pytest.mark.parametrize("delay", [0, 2], ids=["no-delay", "delay-2"])
+def test_closed_loop_with_every_event_agrees(default_plant, step, delay):
+    sc = Scenario(step.duration, step.times, step.setpoints, p0=step.p0, seed=7, events=ALL_EVENTS)
+    a, b = _both(default_plant, IntegralSeparationPI.paper_table2(), sc, delay=delay)
+    # to the noise level everywhere (0.0138 kPa), and bit for bit on the commands here
+    for f in FIELDS:
+        assert np.max(np.abs(getattr(a, f) - getattr(b, f))) < default_plant.sensor.noise_std, f
+    np.testing.assert_array_equal(a.u_valve, b.u_valve)
+
+
+def test_batch_of_perturbed_plants_agrees_and_members_are_independent(default_plant, step):
+    plants = perturbed_plants(default_plant, 4, 11)
+    a, b = _both(plants, IntegralSeparationPI.paper_table2(), step, seeds=[1, 2, 3, 4])
+    assert np.max(np.abs(a.p - b.p)) < 1e-9
+    # a run gives the same bits alone as in the batch
+    alone = simulate(plants[2], IntegralSeparationPI.paper_table2(), step, seeds=3)
+    for f in FIELDS:
+        np.testing.assert_array_equal(getattr(b[2], f), getattr(alone, f))
+
+
+def test_record_states_in_the_compiled_engine(default_plant, step):
+    res = simulate(default_plant, IntegralSeparationPI.paper_table2(), step, record_states=True, engine="compiled")
+    assert res.x.shape == (step.n_steps, 15)
+    np.testing.assert_array_equal(res.x[:, :4], res.p)
+
+
+class _Nan(Controller):
+    name = "nan_at_k"
+
+    def __init__(self, k, dt=0.01):
+        super().__init__(dt=dt)
+        self.k = k
+
+    def reset(self, *, y0=None, u0=None):
+        self._n = 0
+        self._info = None
+
+    def step(self, y, r):
+        self._n += 1
+        self._info = StepInfo(saturated=np.zeros(np.shape(y), dtype=bool))
+        return np.full(np.shape(y), np.nan if self._n > self.k else 0.5)
+
+
+@pytest.mark.parametrize("engine", ["numpy", "compiled"])
+def test_a_nan_command_stops_both_engines(default_plant, step, engine):
+    with pytest.raises(ValueError, match="NaN or inf"):
+        simulate(default_plant, _Nan(5), step, engine=engine)
+
+
+def test_the_pi_fast_path_is_bit_identical_to_the_vectorised_step(default_plant):
+    """One run takes the Python-float path of the paper's PI; a batch the NumPy one: the same bits."""
+
+    class Vectorised(IntegralSeparationPI):
+        def _step_one(self, y, r):
+            return None
+
+    for sc in (Scenario.step_psi(before_psi=[0] * 4, after_psi=[0.5, 1, 1.5, 2], duration=3.0, seed=0),
+               Scenario.step_psi(before_psi=[1, 1, 1, 1], after_psi=[0, 2, 0, 1], duration=3.0, seed=5)):
+        for table in ("paper_table2", "paper_table3"):
+            fast = simulate(default_plant, getattr(IntegralSeparationPI, table)(), sc)
+            slow = simulate(default_plant, getattr(Vectorised, table)(), sc)
+            for f in FIELDS:
+                np.testing.assert_array_equal(getattr(fast, f), getattr(slow, f))
