@@ -61,10 +61,13 @@ def test_metrics_are_physical(quick):
     # a 0 kPa reading for 0.3 s drives a feedback loop to open the valve: the true pressure rises by > 0.5 psi
     drop = ran[ran.scenario == "fault_sensor_dropout_c3"]
     assert (drop["event_peak_dev_psi"] > 0.5).all()
-    # traces: true pressures, (n, 4) kPa, starting at the scenario's p0
+    # traces: true pressures, (n, 4) kPa, starting where the loop holds the scenario's p0 (its sensor reads p0:
+    # the true pressure is off by the run's sensor error, within the accuracy class)
     e = entries[0]
+    sen = Plant.default().sensor
     assert traces[("pi_paper_t2", e.name)].shape == (e.scenario.n_steps, 4)
-    assert np.allclose(traces[("pi_paper_t2", e.name)][0], e.scenario.p0)
+    assert np.allclose(traces[("pi_paper_t2", e.name)][0], e.scenario.p0, rtol=1.01 * sen.span_max,
+                       atol=1.01 * sen.offset_max)
 
 
 def test_ranking_is_consistent_with_the_table(quick):

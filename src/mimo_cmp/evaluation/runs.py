@@ -41,9 +41,9 @@ SPEC_SSE_PSI = paper.SSE_SPEC_PSI
 COLUMNS = ["controller", "scenario", "group", "primary_metric", "rank", "response_time_s", "response_time_true_s",
            "t_opt_s", "ratio_to_t_opt", "overshoot_pct", "coupling_peak_psi", "sse_psi", "iae_psi_s", "effort_v",
            "dp_excess_peak_psi", "dp_time_above_s", "p_excess_peak_psi", "p_time_above_s", "event_peak_dev_psi",
-           "event_recovery_s", "event_iae_psi_s", "n_fallback", "n_not_ok", "n_seeds", "note"]
+           "event_recovery_s", "event_iae_psi_s", "sse_true_psi", "n_fallback", "n_not_ok", "n_seeds", "note"]
 #: the metric columns of one run (psi, s, %, V)
-METRIC_COLUMNS = COLUMNS[5:21]
+METRIC_COLUMNS = COLUMNS[5:22]
 
 
 def _nanmax(a):
@@ -72,10 +72,13 @@ def _step_metrics(entry, res, v, notes):
     if np.all(np.isnan(cp)):
         notes.append("every zone stepped: no coupling peak")
     v["sse_psi"] = kpa_to_psi(float(np.max(metrics.steady_state_error(res, **seg))))
+    # the true pressure's error: what the chamber holds, off the reading by the sensor's error
+    v["sse_true_psi"] = kpa_to_psi(float(np.max(metrics.steady_state_error(res, signal="true", **seg))))
 
 
 def _event_metrics(entry, res, nominal, v, notes):
     v["sse_psi"] = kpa_to_psi(float(np.max(metrics.steady_state_error(res, t0=0.0, signal="true"))))
+    v["sse_true_psi"] = v["sse_psi"]
     ev = metrics.event_response(res, nominal, t_event=entry.t_event)
     v["event_peak_dev_psi"] = kpa_to_psi(float(np.max(ev["peak_dev_kpa"])))
     v["event_recovery_s"] = float(np.max(ev["recovery_time_s"]))
