@@ -36,16 +36,17 @@ def test_integrator_step_too_long_is_refused(default_plant, dt, n_substeps):
     assert n_ok > n_substeps
 
 
-def test_the_suggested_substeps_run_and_agree_with_a_fine_reference(default_plant):
+def test_the_suggested_substeps_run_and_agree_with_a_fine_reference(default_plant, quiet_plant):
     # dt = 0.05 s with the suggested sub-steps: accurate (the dip of zone 4 below 0 gauge is physical: the
-    # wall retracts when zone 3 vents its overshoot; it is the same with 4x finer steps)
+    # wall retracts when zone 3 vents its overshoot; it is the same with 4x finer steps). On the ideal
+    # actuator and sensor: with a dead band the two closed loops would part at a threshold
     dt = 0.05
     sc = _step(dt, duration=3.0)
     ctrl = IntegralSeparationPI.paper_table2(dt=dt)
     with pytest.raises(ValueError, match="n_substeps >= 3"):
         simulate(default_plant, ctrl, sc, n_substeps=2)
-    a = simulate(default_plant, ctrl, sc, n_substeps=3)
-    b = simulate(default_plant, ctrl, sc, n_substeps=12)
+    a = simulate(quiet_plant, ctrl, sc, n_substeps=3)
+    b = simulate(quiet_plant, ctrl, sc, n_substeps=12)
     assert a.meta["checks"]["rk4_z"] <= RK4_Z_MAX
     # no ringing: the lowest pressure (a physical dip) agrees to 1e-3 kPa; elsewhere 0.05 kPa (0.007 psi) is
     # RK4's first-order error at the flow clip's kink with 17 ms steps (measured 0.042 kPa, in the first samples)
@@ -95,16 +96,16 @@ def test_set_point_at_the_sensor_rail_is_refused(default_plant):
 def test_sensor_range_in_psi_is_flagged_and_the_saturated_readings_marked(default_plant):
     """p_max = 15 (psi typed for kPa): the true pressure runs above a reading pinned at 15 kPa."""
     plant = default_plant.replace(sensor=default_plant.sensor.replace(p_max=15.0))
-    sc = Scenario.step_psi(before_psi=[0, 0, 0, 0], after_psi=[2.1, 0, 0, 0], duration=1.5, seed=2)  # 14.5 kPa
+    sc = Scenario(1.5, [0.0], [[0.0, 0.0, 0.0, 14.0]], seed=2)  # the small edge chamber overshoots most
     with pytest.warns(SensorRangeWarning, match="p_max = 15 kPa"):
         res = simulate(plant, IntegralSeparationPI.paper_table2(), sc)
     assert any("sensor range p_max" in w for w in res.meta["checks"]["warnings"])
     # the overshoot takes the true pressure above the rail, where the reading is pinned
-    assert res.p[:, 0].max() > 15.0 + 0.3 and res.y[:, 0].max() == 15.0
+    assert res.p[:, 3].max() > 15.0 + 1.0 and res.y[:, 3].max() == 15.0
     sat = res.flags["sensor_saturated"]
-    np.testing.assert_array_equal(sat[:, 0], res.y[:, 0] >= 15.0)
-    assert sat[:, 0].any() and not sat[:, 1:].any()
-    assert set(res.status[sat[:, 0]]) == {"sensor_saturated"}
+    np.testing.assert_array_equal(sat[:, 3], res.y[:, 3] >= 15.0)
+    assert sat[:, 3].any() and not sat[:, :3].any()
+    assert set(res.status[sat[:, 3]]) == {"sensor_saturated"}
     assert any("sensor saturated" in w for w in res.meta["checks"]["warnings"])
 
 

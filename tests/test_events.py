@@ -80,9 +80,12 @@ def test_pad_load_conserves_gas_when_the_valves_cannot_flow(default_plant):
 def test_pad_load_is_rejected_by_the_pi(default_plant):
     ctrl = IntegralSeparationPI.paper_table2()
     res = simulate(default_plant, ctrl, hold_scenario((PadLoad(t_start=0.5, volume=1.0),), duration=4.0))
-    dev = np.abs(res.p - P0)
+    # true pressures against where the loop held them before the load (its reading at P0: the true pressure
+    # is off P0 by the sensor's error)
+    dev = np.abs(res.p - res.p[0])
     assert dev[(res.t > 0.5) & (res.t < 1.0)].max() > psi_to_kpa(0.05)  # a visible bump ...
     assert dev[res.t > 3.0].max() < psi_to_kpa(0.02)  # ... that the loop removes
+    assert np.abs(res.y[res.t > 3.0] - P0).mean(axis=0).max() < psi_to_kpa(0.005)  # and the reading is back at P0
 
 
 def test_sensor_faults_change_only_the_reading(default_plant):

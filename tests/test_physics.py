@@ -180,8 +180,8 @@ def test_rk4_error_comes_from_the_flow_limit(default_plant):
     # same commands without the flow limit: smooth right-hand side, 4th-order accurate
     head = default_plant.head.replace(fill_max=1e6, vent_max=1e6)
     err = _rk4_vs_radau(head)
-    # measured 1.4e-5 kPa; bound ~2x measured
-    assert err < 3e-5, err
+    # measured 3.0e-5 kPa on the head calibrated for issue 11 (1.4e-5 on the previous one); bound ~2x measured
+    assert err < 6e-5, err
 
 
 # --------------------------------------------------------------------------- coupling (paper Figs. 4-6)

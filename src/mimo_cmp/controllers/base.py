@@ -69,11 +69,16 @@ class Capabilities:
         ``"p_max"``: the chamber pressure limit, kPa). A controller without such limits has none.
     cost : str
         One of :data:`COST_CLASSES`.
+    feedback : bool
+        The controller acts on the reading (``True``), so a run that starts at ``p0`` starts where
+        the loop holds the *reading* at ``p0``; ``False`` for an open-loop schedule, which holds
+        the chambers by its command alone (the true pressure is ``p0``).
     """
 
     batched: bool = True
     settings: frozenset = field(default_factory=frozenset)
     cost: str = "negligible"
+    feedback: bool = True
 
     def __post_init__(self):
         if not isinstance(self.batched, bool):
@@ -83,9 +88,12 @@ class Capabilities:
             raise TypeError(f"settings must be names (str), got {sorted(map(repr, self.settings))}")
         if self.cost not in COST_CLASSES:
             raise ValueError(f"cost must be one of {', '.join(COST_CLASSES)}, got {self.cost!r}")
+        if not isinstance(self.feedback, bool):
+            raise TypeError(f"feedback must be True or False, got {self.feedback!r}")
 
     def to_dict(self) -> dict:
-        return {"batched": self.batched, "settings": sorted(self.settings), "cost": self.cost}
+        return {"batched": self.batched, "settings": sorted(self.settings), "cost": self.cost,
+                "feedback": self.feedback}
 
 
 @dataclass(frozen=True)
@@ -399,6 +407,7 @@ class OpenLoop(Controller):
     """
 
     name = "open_loop"
+    capabilities = Capabilities(feedback=False)
 
     def __init__(self, *, times, commands, dt=0.01, u_min=0.0, u_max=10.0):
         super().__init__(dt=dt, u_min=u_min, u_max=u_max)

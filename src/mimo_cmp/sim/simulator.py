@@ -72,10 +72,11 @@ def _as_list(v, kind):
 def initial_pressures(p0, offset0, span):
     """True chamber pressures at t = 0 for the scenarios' ``p0`` (kPa), given the runs' sensor errors.
 
-    A chamber with ``p0 > 0`` has been held at ``p0`` *as its sensor reads it* (the bumpless start of a
-    loop that regulates the reading), so it truly holds ``(p0 - offset) / (1 + span)``; a chamber at
-    ``p0 = 0`` is vented (its valve at 0 V) and truly at 0 whatever its sensor says. Without sensor
-    errors this is ``p0``.
+    Under a feedback controller (``controller.capabilities.feedback``, the default) a chamber with
+    ``p0 > 0`` has been held at ``p0`` *as its sensor reads it* (the bumpless start of a loop that
+    regulates the reading), so it truly holds ``(p0 - offset) / (1 + span)``; a chamber at ``p0 = 0``
+    is vented (its valve at 0 V) and truly at 0 whatever its sensor says. Without sensor errors this
+    is ``p0``. (An open-loop schedule holds the chambers by its command: there the true pressure is ``p0``.)
     """
     p0 = np.asarray(p0, dtype=float)
     return np.where(p0 > 0, np.maximum((p0 - offset0) / (1.0 + span), 0.0), p0)
@@ -192,7 +193,9 @@ def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = 2, de
         offset0, span, drift = sensor_errors(seed_list, sen)
     else:
         offset0 = span = drift = np.zeros((B, 4))
-    x, u0 = steady_state(initial_pressures(np.stack([sc.p0 for sc in scenarios]), offset0, span), prepare(heads))
+    p0 = np.stack([sc.p0 for sc in scenarios])
+    feedback = getattr(getattr(controller, "capabilities", None), "feedback", True)
+    x, u0 = steady_state(initial_pressures(p0, offset0, span) if feedback else p0, prepare(heads))
     ev = EventSchedule.build([sc.events for sc in scenarios], t, scenario.dt)
     u0_da = saturate_command(u0, act)
     eng = make_engine(EngineSetup(heads=heads, act=act, sen=sen, x0=x, u0=u0_da, noise=noise, offset0=offset0,
