@@ -325,3 +325,87 @@ def rows_to_frame(rows):
 
     return pd.DataFrame([{"target": r.target, "paper": r.paper, "simulated": r.simulated,
                           "tolerance": r.tolerance, "ok": r.ok} for r in rows])
+
+
+# --- variants: other heads that meet every target -------------------------------------------------
+def variant(base: Plant | None = None, *, head=None, actuator=None, sensor=None, refit_resistance=True, seed=0):
+    """A variant head: ``base`` (default: the shipped head) with some parameters changed, ``R`` refitted.
+
+    Where the paper is silent (the valves of chambers 2-4, the walls' stiffness, ...) the shipped head
+    is one guess among several. A variant changes such parameters and refits the flow resistances so
+    that the protocol still identifies the paper's ``T_i`` (:func:`fit_resistances`); whether it meets
+    every other target is for :func:`evaluate` to say (``mimo-cmp run calibration --evaluate-only
+    --params FILE``).
+
+    Parameters
+    ----------
+    base : Plant, optional
+    head, actuator, sensor : dict, optional
+        Fields to change in each section.
+    refit_resistance : bool
+    seed : int
+
+    Returns
+    -------
+    Plant
+    """
+    base = Plant.default() if base is None else base
+    plant = base.replace(head=base.head.replace(**(head or {})), actuator=base.actuator.replace(**(actuator or {})),
+                         sensor=base.sensor.replace(**(sensor or {})))
+    if refit_resistance:
+        plant, _ = fit_resistances(plant, seed=seed)
+    return plant
+
+
+def changed_sections(plant: Plant, base: Plant | None = None) -> dict:
+    """The parameters of ``plant`` that differ from ``base`` (default: the shipped head), as TOML sections.
+
+    Written with :func:`mimo_cmp.plants.params.dumps_toml`, this is a partial parameter file: the
+    shipped head with these keys changed (``Plant.from_toml`` fills in the rest).
+    """
+    base = Plant.default() if base is None else base
+    out = {}
+    for sec in ("head", "actuator", "sensor"):
+        mine, ref = getattr(plant, sec).to_dict(), getattr(base, sec).to_dict()
+        diff = {k: v for k, v in mine.items() if not np.array_equal(np.asarray(v), np.asarray(ref[k]))}
+        if diff:
+            out[sec] = diff
+    return out
+
+
+#: The documented variant heads (``docs/variants.md``): name -> (changes, what it is). Each is written
+#: by :func:`write_variants` as a partial file next to the shipped default, with the resistances
+#: refitted; chamber 1's valve lag (Table 1) is taken from the head the variant starts from.
+VARIANT_CHANGES = {
+    "damped_outer": (lambda base: {"head": {"valve_tau": [float(base.head.valve_tau[0]), 0.033, 0.033, 0.033]}},
+                     "chambers 2-4 better damped under the paper's gains: their valves at the fast end of the "
+                     "paper's 0.1 s response time (valve_tau 0.033 s, the 95 % reading); chamber 1 (Table 1) "
+                     "unchanged; resistances refitted to the paper's T"),
+    "stiff_walls": (lambda base: {"head": {"wall_max": (np.asarray(base.head.wall_max) * 0.5).tolist()}},
+                    "stiffer shared walls: each wall displaces half the volume (wall_max halved, same saturation "
+                    "pressure); resistances refitted to the paper's T"),
+}
+
+
+def write_variants(folder, base: Plant | None = None, *, seed=0) -> dict:
+    """Write every variant of :data:`VARIANT_CHANGES` as ``variant_NAME.toml`` in ``folder``; returns name -> path.
+
+    Run after a recalibration (``mimo-cmp run calibration --install --write-variants``): a variant
+    file is partial, relative to the shipped default, and its resistances are refitted against it.
+    """
+    from pathlib import Path
+
+    from mimo_cmp.plants.params import VARIANTS, dumps_toml
+
+    base = Plant.default() if base is None else base
+    out = {}
+    for name, (changes, what) in VARIANT_CHANGES.items():
+        ch = changes(base)
+        plant = variant(base, **ch, seed=seed)
+        meta = {"variant": name, "what": what, "generated_by": "mimo-cmp run calibration --write-variants",
+                "changed": ", ".join(f"{sec}.{k}" for sec, d in ch.items() for k in d) + " (and head.resistance, "
+                "refitted)", "seed": seed}
+        path = Path(folder) / VARIANTS[name]
+        path.write_text(dumps_toml(changed_sections(plant, base), meta=meta))
+        out[name] = path
+    return out

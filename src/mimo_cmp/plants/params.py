@@ -51,6 +51,9 @@ VALVE_RATED_RANGE_V = (0.0, 10.0)
 LEAK_DECAY_TAU_S = 300.0
 
 DEFAULT_PARAMS_FILE = "default_head.toml"
+#: The documented variant heads shipped next to the default (partial files: the default with some keys
+#: changed, each meeting every calibration target; ``docs/variants.md``): name -> file in ``mimo_cmp.data``.
+VARIANTS = {"damped_outer": "variant_damped_outer.toml", "stiff_walls": "variant_stiff_walls.toml"}
 
 #: The documented assumptions the calibration starts from (``mimo_cmp.calibration.fit``), before
 #: the flow resistances, the valve lag and the fill/vent limits are fitted; every other value of the
@@ -393,6 +396,16 @@ class Plant(_ParamsMixin):
     def default(cls) -> "Plant":
         """The calibrated default plant shipped with the package (the same as ``Plant()``)."""
         return cls()
+
+
+def variant_file(name: str) -> Path:
+    """Path of a shipped variant head (:data:`VARIANTS`), for ``Plant.from_toml`` or ``--params``.
+
+    Raises ``KeyError`` naming the known variants.
+    """
+    if name not in VARIANTS:
+        raise KeyError(f"unknown variant head {name!r}; known: {', '.join(VARIANTS)}")
+    return Path(str(resources.files("mimo_cmp.data").joinpath(VARIANTS[name])))
 
 
 def _toml_value(v) -> str:

@@ -29,6 +29,9 @@ def add_arguments(parser):
     parser.add_argument("--params", default=None, help="plant TOML to evaluate or to start the fit from")
     parser.add_argument("--install", action="store_true",
                         help="write the fitted parameters into the package's default parameter file")
+    parser.add_argument("--write-variants", action="store_true",
+                        help="write the documented variant heads (partial files relative to the result, "
+                             "resistances refitted) next to it, and evaluate every target on each")
 
 
 def run(ctx, args):
@@ -74,3 +77,30 @@ def run(ctx, args):
         with resources.as_file(ref) as dest:
             plant.to_toml(Path(dest), meta=meta)
             ctx.log(f"installed as the package default: {dest}")
+    if getattr(args, "write_variants", False):
+        ref = resources.files("mimo_cmp.data").joinpath(DEFAULT_PARAMS_FILE)
+        folder = Path(str(ref)).parent if args.install else ctx.out_dir
+        paths = calibration.write_variants(folder, plant, seed=ctx.seed)
+        summary = {}
+        for name, path in paths.items():
+            ctx.log(f"variant {name}: {path}")
+            vrows = calibration.evaluate(Plant.from_toml(path) if args.install else _partial(plant, path), seed=ctx.seed)
+            vt = calibration.rows_to_frame(vrows)
+            ctx.write_table(f"calibration_{name}", vt, title=f"Calibration targets on the variant {name}",
+                            echo=False)
+            summary[name] = {"file": str(path), "ok": int(vt["ok"].sum()), "of": len(vt)}
+            ctx.log(f"  {int(vt['ok'].sum())}/{len(vt)} targets ok")
+        ctx.record(variants=summary)
+
+
+def _partial(plant, path):
+    """A partial file read relative to ``plant`` (not the shipped default): for variants of a head not installed."""
+    import sys
+
+    if sys.version_info >= (3, 11):  # pragma: no cover - version switch
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
+    data = tomllib.loads(Path(path).read_text())
+    return plant.replace(**{sec: getattr(plant, sec).replace(**data[sec]) for sec in ("head", "actuator", "sensor")
+                            if sec in data})
