@@ -434,14 +434,19 @@ def test_head_steady_state_rga_is_identity_but_not_over_frequency(head_model, he
     rep = head_report
     assert isinstance(rep, InteractionReport)
     assert rep.steady_state_source == "DC gain"
-    # the DC gain is diag(valve_gain) = 10 I kPa/V: every valve sets its own chamber at steady state
-    np.testing.assert_allclose(rep.steady_state_gain, 10.0 * np.eye(4), rtol=0, atol=1e-9)  # measured 1e-14
+    # the DC gain is diag(K / (1 + R leak)), just under 10 kPa/V (each valve feeds its chamber's small
+    # leak through R): every valve sets its own chamber at steady state
+    h = Plant.default().head
+    np.testing.assert_allclose(rep.steady_state_gain, np.diag(h.valve_gain / (1.0 + h.resistance * h.leak)), rtol=0,
+                               atol=1e-9)  # measured 1e-14
     np.testing.assert_allclose(rep.rga_steady, np.eye(4), rtol=0, atol=1e-6)  # measured 1e-30
     np.testing.assert_allclose(rga(head_model.dcgain()), np.eye(4), rtol=0, atol=1e-6)
     assert rep.rga_number_steady < 1e-6
     assert rep.niederlinski_steady == pytest.approx(1.0, abs=1e-6)
-    assert rep.condition_steady == pytest.approx(1.0, abs=1e-6)
-    assert rep.min_condition_steady == pytest.approx(1.0, abs=1e-6)
+    # the four gains differ by the leaks (0.06 % at most): the condition number is their ratio
+    k = h.valve_gain / (1.0 + h.resistance * h.leak)
+    assert rep.condition_steady == pytest.approx(k.max() / k.min(), abs=1e-6)
+    assert rep.min_condition_steady == pytest.approx(1.0, abs=1e-6)  # scaling removes it
     # ... but the walls and the creep couple the chambers transiently
     band = (OMEGA >= 1.0) & (OMEGA <= 100.0)
     peak = np.max(rep.rga_number[band])
@@ -462,9 +467,10 @@ def test_head_condition_numbers(head_report, head_model):
     c, g = rep.condition_number, rep.min_condition_number
     assert c.shape == g.shape == (OMEGA.size,)
     assert np.all(g <= c * (1 + 1e-9)) and np.all(g >= 1 - 1e-12)
-    # measured on this grid: cond from 1.0001 (0.01 rad/s) to 3.26 (31.6 rad/s); gamma* peaks 2.06 at 21.5 rad/s
+    # measured on this grid (the head calibrated for issue 11): cond from 1.0005 (0.01 rad/s, the leaks' gain
+    # ratio) to 3.66 (before: 1.0001 to 3.26); gamma* peaks about 2 at 21.5 rad/s
     assert c[0] == pytest.approx(1.0, abs=1e-3)
-    assert 3.0 < np.max(c) < 3.5 and 10.0 < OMEGA[np.argmax(c)] < 60.0
+    assert 3.0 < np.max(c) < 4.0 and 10.0 < OMEGA[np.argmax(c)] < 60.0
     assert 1.9 < np.max(g) < 2.2 and 10.0 < OMEGA[np.argmax(g)] < 40.0
     # the report's warm-started optimisation along frequency equals cold starts, frequency by frequency
     G = as_frequency_response(head_model, OMEGA[::10])

@@ -189,8 +189,8 @@ def test_benchmark_quick(tmp_path):
     assert main(["run", "benchmark", "--quick", "--quiet", "--out", str(tmp_path)]) == 0
     out_dir = tmp_path / "benchmark"
     table = pd.read_csv(out_dir / "benchmark.csv")
-    assert list(table.columns) == ["case", "wall_time_s", "ratio_to_simulate", "runs", "notes"]
-    assert len(table) == 6
+    assert list(table.columns) == ["case", "wall_time_s", "ratio_to_simulate", "runs", "cpu_time_s", "notes"]
+    assert len(table) == 7  # one run compiled and NumPy, the batch, two baselines, their extrapolations
     for col in ("wall_time_s", "ratio_to_simulate"):
         assert all(math.isfinite(v) and v > 0 for v in table[col])
     assert set(table["runs"]) == {1, 50}
@@ -204,3 +204,7 @@ def test_benchmark_quick(tmp_path):
     default_sub = inspect.signature(simulate).parameters["n_substeps"].default
     assert params["batch_runs"] == 50 and params["n_substeps"] == default_sub
     assert params["baseline_horizon_s"] == {"solve_ivp": 1.0, "python_control": 1.0}
+    # the engine that ran is recorded, and the acceptance figures are tabulated
+    assert params["engine"]["mode"] in ("compiled", "numpy")
+    accept = pd.read_csv(out_dir / "benchmark_acceptance.csv")
+    assert accept["figure"].str.contains("python-control").any()

@@ -123,10 +123,12 @@ def test_decouplers_of_a_diagonal_model_are_diagonal():
     np.testing.assert_allclose(c.pre.Dv, np.eye(4) / 10.0, atol=1e-12)
 
 
-def test_head_static_decoupler_is_diagonal(head_models):
-    """The head's steady-state gain is diag(10 kPa/V): the static decoupler is the paper's valve gain."""
+def test_head_static_decoupler_is_diagonal(head_models, default_plant):
+    """The head's steady-state gain is diag(K / (1 + R leak)), just under 10 kPa/V (each valve feeds its
+    chamber's leak): the static decoupler is its inverse, diagonal."""
+    h = default_plant.head
     c = StaticDecoupler().design(head_models["lin_1.5psi"])
-    np.testing.assert_allclose(c.pre.Dv, np.eye(4) / 10.0, atol=1e-9)
+    np.testing.assert_allclose(c.pre.Dv, np.diag((1.0 + h.resistance * h.leak) / h.valve_gain), atol=1e-9)
     cw = StaticDecoupler(omega_c=5.0).design(head_models["lin_1.5psi"])
     off = cw.pre.Dv[~np.eye(4, dtype=bool)]
     assert np.abs(off).max() > 1e-3  # the crossover variant does act on the coupling

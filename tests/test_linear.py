@@ -149,9 +149,11 @@ def test_pre_inflated_neighbour_decouples(head):
 def test_dc_gain_is_valve_gain_and_matches_nonlinear_steady_state(op, head, prm):
     name, p, model = op
     G = model.dcgain()
-    # physics: at any equilibrium p = p_valve = K u, so G = diag(K) exactly; the
-    # coupling through walls and creep is only transient. 1e-6 kPa/V; measured 1e-14.
-    np.testing.assert_allclose(G, np.diag(head.valve_gain), rtol=0, atol=1e-6)
+    # physics: at any equilibrium the valve feeds the chamber's leak, (K u - p) / R = leak p, so
+    # G = diag(K / (1 + R leak)) exactly; the coupling through walls and creep is only transient.
+    # 1e-6 kPa/V; measured 1e-14. (Before issue 11 the head had no leak and G was diag(K).)
+    np.testing.assert_allclose(G, np.diag(head.valve_gain / (1.0 + head.resistance * head.leak)), rtol=0, atol=1e-6)
+    assert np.all(np.diag(G) < head.valve_gain)  # the leak is on
 
     # independent check: the steady-state map of the nonlinear model, by solving
     # f(x, u) = 0 numerically for u_op +- du (no use of steady_state), central difference

@@ -242,6 +242,44 @@ def sse_distribution(values_psi) -> dict:
             "ok": bool(factor <= SSE_MEDIAN_FACTOR and cov >= SSE_COVERAGE_MIN)}
 
 
+#: valve hysteresis values of :func:`hysteresis_sweep`, V (0.5 % of the range is 0.05 V)
+HYSTERESIS_SWEEP_V = (0.0, 0.0025, 0.01, 0.025, 0.05, 0.1, 0.2)
+
+
+def hysteresis_sweep(plant: Plant | None = None, *, values=HYSTERESIS_SWEEP_V, seeds=None):
+    """Table 1 over repetitions for several valve hysteresis widths: why the reading's error stays small.
+
+    An integrating loop drives the mean of its reading to the set value: over the last second,
+    ``mean(r - y) = (I_end - I_start) / (Kp Ki 1 s)``, so an error of the paper's 0.0157 psi needs
+    the integrator to move by 4.3 kPa (0.43 V) in that second. A valve hysteresis makes it move (the
+    loop hunts across the band), but the hunting also leaves the 0.02 psi band that the response
+    time is measured in. This sweep shows both at once.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Per hysteresis (V): ``max_abs_response_rel_err`` (of the mean over repetitions),
+        ``n_rows_within_10pct``, ``n_unsettled`` (runs that never settle), ``sse_reading_median_psi``,
+        ``sse_reading_max_psi``, ``sse_true_median_psi``.
+    """
+    import pandas as pd
+
+    plant = Plant.default() if plant is None else plant
+    rows = []
+    for h in values:
+        trial = plant.replace(actuator=plant.actuator.replace(hysteresis=float(h)))
+        long, _ = simulate_over_seeds(trial, seeds=seeds)
+        summ = summarize_over_seeds(long)
+        rel = summ["response_rel_err"].to_numpy()
+        rows.append({"hysteresis_v": float(h), "max_abs_response_rel_err": float(np.max(np.abs(rel))),
+                     "n_rows_within_10pct": int(np.sum(np.abs(rel) <= RESPONSE_MEAN_TOLERANCE)),
+                     "n_unsettled": int(np.sum(~np.isfinite(long["response_s"]))),
+                     "sse_reading_median_psi": float(np.median(long["sse_psi"])),
+                     "sse_reading_max_psi": float(np.max(long["sse_psi"])),
+                     "sse_true_median_psi": float(np.median(long["sse_true_psi"]))})
+    return pd.DataFrame(rows)
+
+
 def gain_readings():
     """The paper's chamber gains (Kp 8, Ki 5 and Table 2) under three readings of their units.
 

@@ -96,7 +96,7 @@ def per_sample_loop(plant: Plant, controller, sc: Scenario, seed: int, integrate
     t = sc.time()
     for k in range(n):
         p_rec[k] = x[SL_P]
-        y = measure(x[SL_P], noise[k], sen, offset=sensor_offset(offset0, drift, t[k]), span=span)
+        y = measure(x[SL_P], noise[k], sen, zero=offset0, offset=sensor_offset(drift, t[k]), span=span)
         u = controller.step(y, ref[k])
         uv_rec[k] = valve(saturate_command(u, act))
         x = integrate(x, uv_rec[k].copy(), k * sc.dt, (k + 1) * sc.dt)

@@ -17,8 +17,10 @@ The chain, per sample (``docs/model.md`` gives every magnitude and its source):
   operator, ``u_h = clip(u_h, u, u + hysteresis)``); at ``u_min`` the valve vents, whatever
   its history;
 * **sensor** (:func:`sensor_reading`): the true pressure with the run's span error, zero
-  offset and drift (:func:`sensor_errors`), the white noise, clipped to the measuring
-  range and quantised by the A/D converter.
+  error and drift (:func:`sensor_errors`), the white noise, clipped to the measuring
+  range and quantised by the A/D converter. The channels are tared vented (at atmosphere),
+  so the zero error vanishes there and reaches its full size within about a kPa of
+  pressure (:data:`TARE_KPA`): a vented chamber reads 0 plus noise.
 
 Quantisers round half up (``floor(x + 0.5)``, identical in NumPy and C).
 """
@@ -32,6 +34,10 @@ from mimo_cmp.plants.params import ActuatorParams, SensorParams
 #: Stream id of the sensor-error draws (a generator of their own, seeded with ``[stream, seed]``), so
 #: that drawing them does not shift the white noise of the same seed.
 SENSOR_ERROR_STREAM = 0x5E450
+#: Pressure scale over which a tared sensor's zero error builds up, kPa: the error is
+#: ``zero (1 - exp(-p / TARE_KPA))`` (0 at atmosphere, 97 % of it at 0.5 psi). An assumption: the
+#: channels are tared vented, and the error band of the datasheet applies to pressurised readings.
+TARE_KPA = 1.0
 
 
 class _NumpyOps:
@@ -40,6 +46,7 @@ class _NumpyOps:
     fmax = staticmethod(np.maximum)
     floor = staticmethod(np.floor)
     fabs = staticmethod(np.abs)
+    exp = staticmethod(np.exp)
 
 
 class _CasadiOps:
@@ -62,6 +69,9 @@ class _CasadiOps:
 
     def fabs(self, a):
         return self.ca.fabs(a)
+
+    def exp(self, a):
+        return self.ca.exp(a)
 
 
 NUMPY_OPS = _NumpyOps()
@@ -187,7 +197,8 @@ def sensor_errors(seeds, sen: SensorParams, n_zones: int = 4):
     Returns
     -------
     offset : (B, 4) ndarray, kPa
-        Uniform in ``[-offset_max, offset_max]``.
+        The zero error, uniform in ``[-offset_max, offset_max]`` (tared away at atmosphere:
+        :func:`sensor_reading`).
     span : (B, 4) ndarray
         Relative span error, uniform in ``[-span_max, span_max]``.
     drift : (B, 4) ndarray, kPa/s
@@ -199,18 +210,37 @@ def sensor_errors(seeds, sen: SensorParams, n_zones: int = 4):
     return draws[0] * sen.offset_max, draws[1] * sen.span_max, draws[2] * sen.drift_max
 
 
-def sensor_offset(offset0, drift, t, extra=None):
-    """Total zero offset at time ``t`` (s): ``offset0 + drift t`` (kPa), plus an event's ``extra`` offset."""
-    off = offset0 + drift * t
+def sensor_offset(drift, t, extra=None):
+    """Additive offset of the reading at time ``t`` (s): the drift since the tare ``drift t`` (kPa), plus an
+    event's ``extra`` offset (bias, drift faults)."""
+    off = drift * t
     return off if extra is None else off + extra
 
 
-def sensor_reading(p, noise, *, offset, span, p_min, p_max, step, ops=NUMPY_OPS):
-    """The reading ``Q(clip((1 + span) p + offset + noise))`` (kPa; the expression of :func:`measure`)."""
-    return _converter(p + span * p + offset + noise, p_min, p_max, step, ops)
+def zero_error(p, zero, ops=NUMPY_OPS):
+    """The tared sensor's zero error at pressure ``p`` (kPa): ``zero (1 - exp(-max(p, 0) / TARE_KPA))``."""
+    return zero * (1.0 - ops.exp(-ops.fmax(p, 0.0) * (1.0 / TARE_KPA)))
 
 
-def measure(p, noise, sen: SensorParams, *, offset=0.0, span=0.0):
+def sensor_reading(p, noise, *, zero, offset, span, p_min, p_max, step, ops=NUMPY_OPS):
+    """The reading ``Q(clip((1 + span) p + zero_error(p) + offset + noise))``, kPa (:func:`measure`)."""
+    return _converter(p + span * p + zero_error(p, zero, ops) + offset + noise, p_min, p_max, step, ops)
+
+
+def held_reading_inverse(y, zero, span, n_iter=6):
+    """The true pressure whose noise-free reading is ``y`` (kPa), for the run's ``zero`` and ``span`` errors.
+
+    Solves ``(1 + span) p + zero_error(p) = y`` by fixed-point iteration (the error's slope is at most
+    ``|zero| / TARE_KPA``, a few tenths, so 6 iterations reach 1e-5 kPa); ``y <= 0`` gives ``y``.
+    """
+    y = np.asarray(y, dtype=float)
+    p = y.copy()
+    for _ in range(n_iter):
+        p = (y - zero_error(p, zero)) / (1.0 + span)
+    return np.where(y > 0, np.maximum(p, 0.0), y)
+
+
+def measure(p, noise, sen: SensorParams, *, zero=0.0, offset=0.0, span=0.0):
     """Sensor reading of chamber pressures.
 
     Parameters
@@ -220,8 +250,10 @@ def measure(p, noise, sen: SensorParams, *, offset=0.0, span=0.0):
     noise : (..., 4) ndarray, kPa
         White noise sample (drawn by the caller from a seeded generator).
     sen : SensorParams
+    zero : (..., 4) array_like, kPa
+        The sensor's zero error (:func:`zero_error`); default 0.
     offset : (..., 4) array_like, kPa
-        The sensor's zero offset at this instant (:func:`sensor_offset`); default 0.
+        Additive offset at this instant (drift, faults: :func:`sensor_offset`); default 0.
     span : (..., 4) array_like
         The sensor's relative span error; default 0.
 
@@ -231,5 +263,5 @@ def measure(p, noise, sen: SensorParams, *, offset=0.0, span=0.0):
         Clipped to the measuring range and quantised by the A/D converter. A reading at
         ``p_max`` is a saturated sensor: the pressure may be anywhere above it.
     """
-    return sensor_reading(p, noise, offset=offset, span=span, p_min=sen.p_min, p_max=sen.p_max,
+    return sensor_reading(p, noise, zero=zero, offset=offset, span=span, p_min=sen.p_min, p_max=sen.p_max,
                           step=quantizer_step(sen.p_min, sen.p_max, sen.adc_bits))

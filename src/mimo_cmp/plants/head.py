@@ -253,6 +253,15 @@ def steady_state(p, prm):
     return x, p_valve / prm.valve_gain
 
 
+def held_pressure(u, prm):
+    """Chamber pressures that a constant valve command ``u`` (V, ``(..., 4)``) holds at equilibrium, kPa.
+
+    ``K u / (1 + R leak)``: the valve feeds the leak through ``R`` (the inverse of :func:`steady_state`'s
+    command, for commands inside the flow limits).
+    """
+    return np.asarray(u, dtype=float) * prm.valve_gain / (1.0 + prm.resistance * prm.leak)
+
+
 def _lag_tau(valve_tau, creep_tau, wall_tau):
     n = valve_tau.shape[:-1]
     return np.concatenate(

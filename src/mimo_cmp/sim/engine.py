@@ -154,9 +154,10 @@ class NumpyEngine:
                 noise = noise * ev.noise_scale[k]
         else:  # the reading after the last sample (not recorded by the simulator)
             t, noise, extra = s.t[-1] + s.dt, np.zeros_like(p), None
-        offset = act_mod.sensor_offset(s.offset0, s.drift, t, extra)
+        offset = act_mod.sensor_offset(s.drift, t, extra)
         p_min, p_max, step = self._sen
-        y = act_mod.sensor_reading(p, noise, offset=offset, span=s.span, p_min=p_min, p_max=p_max, step=step)
+        y = act_mod.sensor_reading(p, noise, zero=s.offset0, offset=offset, span=s.span, p_min=p_min, p_max=p_max,
+                                   step=step)
         self.buf.y[k] = y
         return int(np.count_nonzero(y >= p_max))
 
@@ -259,8 +260,9 @@ def _casadi_functions():
                                                                     "evoff"))
     t = SX.sym("t")
     sp = SX.sym("sen", 3)  # p_min, p_max, A/D step
-    offset = act_mod.sensor_offset(off0, drift, t, evoff)
-    y = act_mod.sensor_reading(p, nz * ns, offset=offset, span=span, p_min=sp[0], p_max=sp[1], step=sp[2], ops=aops)
+    offset = act_mod.sensor_offset(drift, t, evoff)
+    y = act_mod.sensor_reading(p, nz * ns, zero=off0, offset=offset, span=span, p_min=sp[0], p_max=sp[1], step=sp[2],
+                               ops=aops)
     f_sense = ca.Function("mimo_sense", [p, nz, ns, off0, drift, t, evoff, span, sp], [y])
     return f_act, f_rk4, f_sense
 

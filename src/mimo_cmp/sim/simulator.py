@@ -43,7 +43,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from mimo_cmp import validation
-from mimo_cmp.plants.actuators import saturate_command, sensor_errors
+from mimo_cmp.plants.actuators import held_reading_inverse, saturate_command, sensor_errors
 from mimo_cmp.plants.head import SL_P, prepare, steady_state
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.sim.checks import check_run
@@ -74,12 +74,12 @@ def initial_pressures(p0, offset0, span):
 
     Under a feedback controller (``controller.capabilities.feedback``, the default) a chamber with
     ``p0 > 0`` has been held at ``p0`` *as its sensor reads it* (the bumpless start of a loop that
-    regulates the reading), so it truly holds ``(p0 - offset) / (1 + span)``; a chamber at ``p0 = 0``
-    is vented (its valve at 0 V) and truly at 0 whatever its sensor says. Without sensor errors this
-    is ``p0``. (An open-loop schedule holds the chambers by its command: there the true pressure is ``p0``.)
+    regulates the reading), so it truly holds the pressure whose reading is ``p0``
+    (:func:`~mimo_cmp.plants.actuators.held_reading_inverse`); a chamber at ``p0 = 0`` is vented (its
+    valve at 0 V) and at 0. Without sensor errors this is ``p0``. (An open-loop schedule holds the
+    chambers by its command: there the true pressure is ``p0``.)
     """
-    p0 = np.asarray(p0, dtype=float)
-    return np.where(p0 > 0, np.maximum((p0 - offset0) / (1.0 + span), 0.0), p0)
+    return held_reading_inverse(p0, offset0, span)
 
 
 def _describe_all(scenarios):

@@ -31,6 +31,7 @@ from mimo_cmp.reproduction import (
     SSE_MEDIAN_FACTOR,
     compare_gain_readings,
     compute_over_seeds,
+    hysteresis_sweep,
     scenarios,
     sse_distribution,
 )
@@ -106,6 +107,10 @@ def run(ctx, args):
             f"pressure: median {d['median']:.4f} psi (paper {d['paper_median']:.4f}), 10-90 % "
             f"{d['q10']:.4f}-{d['q90']:.4f}; of the reading: median {dist['reading']['median']:.5f} psi")
     ctx.save_figure(plot(res, summary), "table1_responses")
+    sweep = hysteresis_sweep(plant, seeds=seeds)
+    ctx.write_table("table1_hysteresis", sweep, title="Why the reading's steady-state error stays small: Table 1 "
+                    f"over {len(seeds)} seeds with other valve hysteresis widths (V; 0.05 V = 0.5 % of the range)",
+                    echo=ctx.verbose)
     readings = compare_gain_readings(plant, seeds=seeds)
     ctx.write_table("gain_readings", readings, title="Why the gains are read as dimensionless (ideal form): "
                     f"Table 1 mean response times over {len(seeds)} seeds under three readings of the paper's gain "

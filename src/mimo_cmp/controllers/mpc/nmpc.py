@@ -251,7 +251,8 @@ class NMPC(LoopedController):
         Xn = self._F.map(N)(X[:, :N], U)
         g = [ca.vec(X[:, 0] - x0), ca.vec(X[:, 1:] - Xn)]
         Q, Ru, Rdu = (ca.DM(np.diag(v)) for v in (s.q_y, s.r_u, s.r_du))
-        K = ca.DM(np.asarray(self.head.valve_gain, dtype=float))
+        # the model's static gain: the valve feeds the chamber's leak, K / (1 + R leak)
+        K = ca.DM(np.asarray(_head.held_pressure(np.ones(4), self.head), dtype=float))
         J = 0
         du_rows, p_rows, dp_rows = [], [], []
         for j in range(N):
@@ -292,7 +293,7 @@ class NMPC(LoopedController):
 
     def _init_member(self, b, y):
         y0, u0 = self._member_start(b, y)
-        x, _ = _head.steady_state(np.asarray(u0) * self.head.valve_gain, self.head)
+        x, _ = _head.steady_state(_head.held_pressure(u0, self.head), self.head)  # what u0 holds (through the leak)
         return {"x": x, "d": y0 - x[:4], "u_prev": u0.copy(), "plan": None, "age": 0, "w": None}
 
     def _admissible_reference(self, r):
