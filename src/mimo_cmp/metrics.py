@@ -74,10 +74,18 @@ def _signal(res, which):
     raise ValueError("signal must be 'measured' or 'true'")
 
 
+def _before(res, i0):
+    """Set pressures before sample ``i0``: the sample before, or at t = 0 the run's initial pressures
+    (``res.p0``, the scenario's; the true ``p[0]`` if unknown: under sensor errors the true start differs)."""
+    if i0 > 0:
+        return res.r[i0 - 1]
+    p0 = getattr(res, "p0", None)
+    return res.p[0] if p0 is None else p0
+
+
 def _step_sizes(res, i0):
     """Set-pressure change at sample ``i0`` (against the sample before)."""
-    before = res.r[i0 - 1] if i0 > 0 else res.p[0]
-    return res.r[i0] - before
+    return res.r[i0] - _before(res, i0)
 
 
 def response_time(res, *, band_psi=DEFAULT_BAND_PSI, t0=None, t1=None, signal="measured"):
@@ -117,7 +125,7 @@ def rise_time(res, *, t0=None, t1=None, signal="measured", lo=0.1, hi=0.9):
     """10-90 % rise time of the stepped zones, s (``nan`` for the others)."""
     i0, i1 = segment(res, t0, t1)
     y = _signal(res, signal)[i0:i1]
-    start = res.r[i0 - 1] if i0 > 0 else res.p[0]
+    start = _before(res, i0)
     dr = res.r[i1 - 1] - start
     with np.errstate(invalid="ignore", divide="ignore"):
         frac = (y - start) / dr
@@ -136,7 +144,7 @@ def overshoot(res, *, t0=None, t1=None, signal="measured"):
     """Overshoot beyond the final set value, percent of the step (``nan`` if not stepped)."""
     i0, i1 = segment(res, t0, t1)
     y = _signal(res, signal)[i0:i1]
-    start = res.r[i0 - 1] if i0 > 0 else res.p[0]
+    start = _before(res, i0)
     r_end = res.r[i1 - 1]
     dr = r_end - start
     sgn = np.sign(dr)
@@ -240,7 +248,7 @@ def wall_allowance(res, *, dp_max_psi=DEFAULT_DP_MAX_PSI, band_psi=DEFAULT_BAND_
         Walls (1,2), (2,3), (3,4).
     """
     r_dp = np.max(np.abs(np.diff(res.r, axis=-1)), axis=0)
-    p0_dp = np.abs(np.diff(res.p[0], axis=-1))
+    p0_dp = np.abs(np.diff(_before(res, 0), axis=-1))
     return _allowance(np.maximum(r_dp, p0_dp), dp_max_psi, band_psi)
 
 

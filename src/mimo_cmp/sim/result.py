@@ -44,6 +44,11 @@ class SimResult:
         interventions), ``(n, 4)`` or ``(n, B, 4)`` bool each; empty when it reported none.
     meta : dict
         Scenario, controller and plant description (for manifests).
+    p0 : ndarray or None, kPa
+        The scenario's initial pressures ``(4,)`` or ``(B, 4)``: what the run started holding, as set
+        pressures (the set point "before" a step at t = 0). The true pressure at t = 0 differs from
+        it by the sensor's error under a feedback controller (the loop held the reading at ``p0``).
+        ``None``: unknown (then metrics take ``p[0]``).
     """
 
     t: np.ndarray
@@ -58,6 +63,7 @@ class SimResult:
     fallback: np.ndarray | None = None
     flags: dict = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
+    p0: np.ndarray | None = None
 
     @property
     def batch_size(self) -> int | None:
@@ -82,7 +88,7 @@ class SimResult:
             t=self.t, y=pick(self.y), p=pick(self.p), u=pick(self.u), u_valve=pick(self.u_valve),
             r=pick(self.r), x=pick(self.x), step_time=self.step_time, status=self.status,
             fallback=self.fallback, flags={k: pick(v) for k, v in self.flags.items()},
-            meta={**self.meta, "batch_index": int(i)},
+            meta={**self.meta, "batch_index": int(i)}, p0=None if self.p0 is None else self.p0[i],
         )
 
     def __iter__(self):

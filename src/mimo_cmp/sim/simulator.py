@@ -274,5 +274,5 @@ def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = 2, de
     return SimResult(
         t=t, y=sq(y_rec[:n]), p=sq(buf.p[:n]), u=sq(u_rec), u_valve=sq(buf.uv), r=sq(ref),
         x=None if buf.x is None else sq(buf.x), step_time=step_time, status=status, fallback=fallback,
-        flags={name: sq(v) for name, v in flags.items()}, meta=meta,
+        flags={name: sq(v) for name, v in flags.items()}, meta=meta, p0=p0[0].copy() if single else p0.copy(),
     )

@@ -84,7 +84,8 @@ def run(ctx, args):
         summary = {}
         for name, path in paths.items():
             ctx.log(f"variant {name}: {path}")
-            vrows = calibration.evaluate(Plant.from_toml(path) if args.install else _partial(plant, path), seed=ctx.seed)
+            # read relative to the fitted head (the shipped default this process loaded may be the old one)
+            vrows = calibration.evaluate(_partial(plant, path), seed=ctx.seed)
             vt = calibration.rows_to_frame(vrows)
             ctx.write_table(f"calibration_{name}", vt, title=f"Calibration targets on the variant {name}",
                             echo=False)
