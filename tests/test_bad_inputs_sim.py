@@ -11,6 +11,7 @@ import warnings
 import numpy as np
 import pytest
 
+from mimo_cmp.controllers.base import OpenLoop
 from mimo_cmp.controllers.pi import IntegralSeparationPI
 from mimo_cmp.sim import Scenario, simulate
 from mimo_cmp.sim.checks import RK4_Z_MAX, SensorRangeWarning, fastest_rate, min_substeps, reach_kpa
@@ -45,9 +46,13 @@ def test_the_suggested_substeps_run_and_agree_with_a_fine_reference(default_plan
     ctrl = IntegralSeparationPI.paper_table2(dt=dt)
     with pytest.raises(ValueError, match="n_substeps >= 3"):
         simulate(default_plant, ctrl, sc, n_substeps=2)
-    a = simulate(quiet_plant, ctrl, sc, n_substeps=3)
-    b = simulate(quiet_plant, ctrl, sc, n_substeps=12)
-    assert a.meta["checks"]["rk4_z"] <= RK4_Z_MAX
+    loop = simulate(quiet_plant, ctrl, sc, n_substeps=3)
+    assert loop.meta["checks"]["rk4_z"] <= RK4_Z_MAX
+    # the integrator judged on the same commands (the closed loops would part where the PI's integral
+    # separation switches on a threshold): the loop's commands replayed open loop, 3 and 12 sub-steps
+    replay = OpenLoop(times=loop.t, commands=loop.u, dt=dt)
+    a = simulate(quiet_plant, replay, sc, n_substeps=3)
+    b = simulate(quiet_plant, replay, sc, n_substeps=12)
     # no ringing: the lowest pressure (a physical dip) agrees to 1e-3 kPa; elsewhere 0.05 kPa (0.007 psi) is
     # RK4's first-order error at the flow clip's kink with 17 ms steps (measured 0.042 kPa, in the first samples)
     assert a.p.min() == pytest.approx(b.p.min(), abs=1e-3)

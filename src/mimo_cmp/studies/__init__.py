@@ -19,6 +19,7 @@ STUDIES = {
     "comparison": "mimo_cmp.studies.comparison",
     "robustness": "mimo_cmp.studies.robustness",
     "conclusions": "mimo_cmp.studies.conclusions",
+    "wafer": "mimo_cmp.studies.wafer",
 }
 
 

@@ -35,7 +35,7 @@ from mimo_cmp.reproduction import (
     scenarios,
     sse_distribution,
 )
-from mimo_cmp.studies.options import positive_int
+from mimo_cmp.studies.options import plant_file, positive_int
 from mimo_cmp.units import kpa_to_psi
 
 DESCRIPTION = ("Paper's Table 1 over noise seeds: chamber 1 stepped 0.5-2 psi, chamber 2 pre-inflated, paper PI, "
@@ -68,7 +68,7 @@ def plot(res, summary, n_rows=8):
 
 
 def add_arguments(parser):
-    parser.add_argument("--params", default=None, help="plant parameter TOML file (default: the calibrated default)")
+    parser.add_argument("--params", type=plant_file, default=None, help="plant parameter TOML file (default: the calibrated default)")
     parser.add_argument("--n-seeds", type=positive_int, default=N_SEEDS,
                         help=f"repetitions of every row (default {N_SEEDS})")
 
