@@ -112,6 +112,12 @@ def test_offset_free_on_nonlinear_plant_with_paper_model(default_plant):
 
 
 # --- differential-pressure limit ------------------------------------------------------
+def _sensor_error_psi(plant, p_kpa):
+    """Largest error of the plant's sensor at ``p_kpa`` (zero error plus span error, psi): an MPC holds its
+    *reading* within a limit, so the true pressure may pass the limit by this much (issue 11's sensor)."""
+    return float(kpa_to_psi(plant.sensor.offset_max + plant.sensor.span_max * p_kpa))
+
+
 def test_dp_limit_pi_exceeds_mpc_keeps(default_plant, lin_model):
     sc = bench.dp_scenario()
     dp_max_psi = kpa_to_psi(bench.DP_MAX_KPA)
@@ -122,7 +128,8 @@ def test_dp_limit_pi_exceeds_mpc_keeps(default_plant, lin_model):
     dp_pi = kpa_to_psi(np.max(np.abs(np.diff(res_pi.p, axis=-1))))
     dp_mpc = kpa_to_psi(np.max(np.abs(np.diff(res_mpc.p, axis=-1))))
     assert dp_pi > dp_max_psi + 0.1, dp_pi  # the PI's transient overstresses a wall
-    assert dp_mpc <= dp_max_psi + DP_TOL_PSI, dp_mpc
+    # a wall sees two sensors' errors
+    assert dp_mpc <= dp_max_psi + DP_TOL_PSI + 2 * _sensor_error_psi(default_plant, res_mpc.p.max()), dp_mpc
     sse = kpa_to_psi(metrics.steady_state_error(res_mpc))
     assert np.all(sse < SSE_SPEC_PSI), sse
 
@@ -136,7 +143,7 @@ def test_infeasible_reference_is_flagged_and_safe(default_plant, lin_model):
     res = simulate(default_plant, ctrl, sc)
     assert set(res.status[5:]) == {"reference_infeasible"}
     assert np.all(np.isfinite(res.u))
-    assert kpa_to_psi(res.p.max()) <= 3.0 + DP_TOL_PSI
+    assert kpa_to_psi(res.p.max()) <= 3.0 + DP_TOL_PSI + _sensor_error_psi(default_plant, p_max)
     assert kpa_to_psi(res.p[-50:].mean()) > 3.0 - 0.05  # it goes to the limit, not somewhere else
     assert ctrl.info.reference_clipped.all()
 
