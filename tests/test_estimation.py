@@ -159,3 +159,37 @@ def test_bad_arguments_are_clear_errors(dh, lin):
         PredictionModel.linear(lin.discretize(0.02), dt=0.01)
     with pytest.raises(ValueError, match="y0"):
         pm.start(np.full(3, 1.0), np.zeros(4))
+
+
+@pytest.mark.parametrize("disturbance", ["output", "input"])
+def test_held_disturbance_entries_keep_their_estimate_and_variance(disturbance, lin):
+    """A correction with the disturbance's weight 0 on zones 1 and 4 leaves those entries at their prediction, moves
+    the states and the other entries exactly as the full correction does, and the covariance follows the gain
+    used (Joseph form): the held entries' variance is not reduced by the measurement, so their next prior variance
+    is the last one plus ``q_d`` (analytic on a linear model, whose ``A_z`` has an identity disturbance block).
+    With every weight 1 the Joseph form is the optimal gain's ``(I - L H) P^-`` (to 1e-12)."""
+    pm = PredictionModel.linear(lin, dt=0.01, disturbance=disturbance)
+    y0, u0 = psi_to_kpa(np.full(4, 1.5)), np.full(4, 1.03)
+    y = y0 + np.array([0.05, -0.03, 0.02, 0.04])
+    full, held = _ekf(pm), _ekf(pm)
+    for f in (full, held):
+        f.start(y0, u0)
+        f._set_gain(f.P_prior + 0.1 * np.eye(pm.nx + 4))  # away from steady, so that the gain matters
+    nx = pm.nx
+    P0 = held.P_prior.copy()
+    xf, df = full.correct(y)
+    xh, dh_ = held.correct(y, disturbance_weight=[0.0, 1.0, 1.0, 0.0])
+    np.testing.assert_array_equal(dh_[[0, 3]], held.d_prior[[0, 3]])
+    np.testing.assert_allclose(dh_[[1, 2]], df[[1, 2]], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(xh, xf, rtol=0, atol=1e-15)
+    held.predict(u0)
+    idx = nx + np.array([0, 3])
+    np.testing.assert_allclose(held.P_prior[idx, idx], P0[idx, idx] + KF["kf_q_d"], rtol=1e-12)
+    # Joseph form with the optimal gain: (I - L H) P (I - L H)' + L R L' = (I - L H) P
+    f = _ekf(pm)
+    f.start(y0, u0)
+    L, H, P = f.gain, f.H, f.P_prior
+    IL = np.eye(nx + 4) - L @ H
+    np.testing.assert_allclose(IL @ P @ IL.T + L @ f.R @ L.T, IL @ P, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="disturbance_weight"):
+        f.correct(y, disturbance_weight=1.5)

@@ -68,12 +68,13 @@ def test_one_iteration_on_a_linear_model_is_the_linear_mpc(disturbance, lin, dh)
 
 
 def test_on_a_linear_model_it_runs_the_linear_mpc_closed_loop(lin, dh, default_plant):
-    """Designed on the same linear model, with the same filter, the real-time NMPC and the linear MPC (DAQP, no
-    terminal cost) give the same commands over a closed-loop run on the nonlinear head with sensor noise (1e-6 V;
-    measured 1e-11 V). The D/A converter and the valve dead band are off for this check: a difference of 1e-13 V
-    on a quantisation step would otherwise become one step (2.4 mV) and the runs would part."""
+    """Designed on the same linear model, with the same filter (no disturbance hold), the real-time NMPC and the
+    linear MPC (DAQP, no terminal cost) give the same commands over a closed-loop run on the nonlinear head with
+    sensor noise (1e-6 V; measured 1e-11 V). The D/A converter and the valve dead band are off for this check: a
+    difference of 1e-13 V on a quantisation step would otherwise become one step (2.4 mV) and the runs would
+    part."""
     kf = {"kf_q_x": 1e-4, "kf_q_d": 1e-2, "kf_r": 0.0138**2, "disturbance": "output", "dp_max": DP}
-    c = RTINMPC(head=dh, horizon=N, kf_q_p=kf["kf_q_x"], **kf).design(lin)
+    c = RTINMPC(head=dh, horizon=N, kf_q_p=kf["kf_q_x"], disturbance_hold=0.0, **kf).design(lin)  # as the MPC's
     m = MPC(backend="daqp", horizon=N, terminal="none", **kf).design(lin)
     plant = default_plant.replace(actuator=default_plant.actuator.replace(dac_bits=0, deadband=0.0))
     sc = Scenario.step_psi(before_psi=[1.0] * 4, after_psi=[1.2, 1.4, 1.6, 1.4], duration=0.6, seed=4)
@@ -251,3 +252,29 @@ def test_failed_preparation_falls_back(dh):
         u = c.step(y0, y0 + 1.0)
         assert c.info.status == "error" and c.info.fallback
         np.testing.assert_array_equal(u, y0 / 10.0)
+
+
+def test_disturbance_hold_is_offset_free_and_leaves_events_alone(dh, default_plant):
+    """The disturbance hold after a set-point change (``disturbance_hold``, ``disturbance_release``): a step in
+    chamber 2 with a leak in chamber 2 from the start (a disturbance the hold must not keep out): every zone still
+    settles to its set pressure (steady error below 0.005 psi; the sensor's noise std is 0.002 psi) once the hold is
+    released; and at a constant set point (a supply drop) the hold never acts: the commands are bit-identical to
+    those without it."""
+    from mimo_cmp.sim.events import Leak, SupplyDrop
+
+    hold = {"disturbance_hold": 0.2, "disturbance_release": 0.1}
+    p0, r = psi_to_kpa(np.array([1.5, 0.5, 1.5, 1.5])), psi_to_kpa(np.full(4, 1.5))
+    sc = Scenario(1.5, [0.0], [r], p0=p0, seed=2, events=(Leak(chamber=2, t_start=0.0, conductance=0.3),))
+    c = make("nmpc_rti", dh, **hold)
+    assert c.disturbance_hold == 0.2 and c.disturbance_release == 0.1
+    res = simulate(default_plant, c, sc)
+    assert set(res.status) == {"ok"}
+    assert np.all(kpa_to_psi(np.abs(metrics.steady_state_error(res, window=0.4))) < 0.005)
+    sd = Scenario(0.8, [0.0], [r], p0=r, seed=3, events=(SupplyDrop(t_start=0.2, fraction=0.3),))
+    a = simulate(default_plant, make("nmpc_rti", dh, disturbance_hold=0.0), sd)
+    b = simulate(default_plant, make("nmpc_rti", dh, **hold), sd)
+    np.testing.assert_array_equal(a.u, b.u)
+    with pytest.raises(ValueError, match="disturbance_hold"):
+        RTINMPC(head=dh, disturbance_hold=-0.1)
+    with pytest.raises(ValueError, match="disturbance_release"):
+        RTINMPC(head=dh, disturbance_release=float("nan"))

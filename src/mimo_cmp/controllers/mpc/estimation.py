@@ -38,7 +38,9 @@ measurement noise ``R = r I``. It is split the way a real-time loop needs it:
 
 * :meth:`~ExtendedKalmanFilter.correct` (when a measurement arrives):
   ``z = z^- + L (y - C z^-)`` with the gain ``L`` computed beforehand -- one
-  matrix-vector product;
+  matrix-vector product; optionally with the disturbance's rows of ``L`` weighted (0: that
+  entry held; the real-time NMPC's hold after a set-point change), the covariance then
+  updated in Joseph form with the gain used;
 * :meth:`~ExtendedKalmanFilter.predict` (after the command is applied): the covariance
   update ``P = (I - L H) P^-`` (the gain is the optimal one; the covariance is kept
   symmetric), the prediction
@@ -490,6 +492,7 @@ class ExtendedKalmanFilter:
         self.x_prior = self.d_prior = self.x = self.d = None
         self.P_prior = self.gain = None
         self._u_last = None
+        self._d_weight = None  # the disturbance rows' weights of the last correction (None: all 1)
 
     def _jacobian(self, x, u, d):
         """``(z_next, A_z)`` at ``(x, u, d)``."""
@@ -532,14 +535,28 @@ class ExtendedKalmanFilter:
         """``y - C x^- - Cd d^- - y_off`` (4,), kPa: the new information in a measurement."""
         return y - self.model.output(self.x_prior, self.d_prior)
 
-    def correct(self, y, innovation=None):
+    def correct(self, y, innovation=None, disturbance_weight=1.0):
         """Measurement update with ``y`` (4,) kPa; returns ``(x, d)``.
 
-        ``innovation`` may be given when the caller already computed it (:meth:`innovation`).
+        Parameters
+        ----------
+        y : (4,) ndarray, kPa
+        innovation : (4,) ndarray, kPa, optional
+            When the caller already computed it (:meth:`innovation`).
+        disturbance_weight : float or (4,) array_like in [0, 1]
+            Fraction of the Kalman correction applied to each disturbance entry (1: the filter; 0:
+            that entry held, the states corrected with their own gain rows). With a weight below 1 the gain is not the optimal one, and :meth:`predict` updates the
+            covariance in Joseph form with the gain actually used, so ``P`` stays the error
+            covariance of the estimate.
         """
         e = self.innovation(y) if innovation is None else innovation
         dz = self.gain @ e
         nx = self.model.nx
+        if np.all(np.asarray(disturbance_weight) == 1.0):
+            self._d_weight = None
+        else:
+            self._d_weight = validation.per_element("disturbance_weight", disturbance_weight, N_U, lo=0.0, hi=1.0)
+            dz[nx:] *= self._d_weight
         self.x = self.x_prior + dz[:nx]
         self.d = self.d_prior + dz[nx:]
         if self.project:
@@ -549,7 +566,13 @@ class ExtendedKalmanFilter:
 
     def predict(self, u):
         """Covariance update of the last correction, then the time update with the command ``u`` (4,) V."""
-        P = self.P_prior - self.gain @ (self.H @ self.P_prior)  # (I - L H) P^-, L the optimal gain
+        if self._d_weight is None:
+            P = self.P_prior - self.gain @ (self.H @ self.P_prior)  # (I - L H) P^-, L the optimal gain
+        else:  # the gain used (disturbance rows scaled): Joseph form (I - L H) P^- (I - L H)' + L R L'
+            L = self.gain.copy()
+            L[self.model.nx:] *= self._d_weight[:, None]
+            IL = self._I - L @ self.H
+            P = IL @ self.P_prior @ IL.T + L @ self.R @ L.T
         u = np.asarray(u, dtype=float)
         self._u_last = u
         z_next, Az = self._jacobian(self.x, u, self.d)

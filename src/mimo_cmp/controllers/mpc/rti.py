@@ -51,6 +51,19 @@ that the slacks' Hessian is diagonal and that the rate and wall rows are differe
 other rows) costs about a tenth of that, and DAQP then solves the least-distance problem
 directly (``H = None, f = None``). Measured in ``docs/mpc.md``.
 
+Disturbance hold after a set-point change
+-----------------------------------------
+With the input (valve offset) disturbance model, the design head's model error during a fast
+step is read as a valve offset, which then has to unwind. For ``disturbance_hold`` seconds
+after the set pressure of a zone changes (at the first sample: a set pressure away from the
+start), the estimator does not correct that zone's disturbance (its Kalman gain rows are not
+applied, the covariance follows the gain used, Joseph form); the states, and the other zones'
+disturbances, are corrected as usual, and after the hold (and a linear ``disturbance_release``)
+the filter is the plain EKF again: offset-free as before, and at a constant set point (every
+disturbance event) the commands are bit-identical to those without a hold. That lets the
+disturbance estimate be faster (:data:`RTI_KF_Q_D`) without the steps paying for it. Measured in
+``docs/mpc.md``.
+
 Failure handling as in the other MPCs: a QP that DAQP does not solve (after a cold retry
 when the warm start was refused) or a plan that breaks a hard limit falls back to the
 previous plan shifted by one sample, then hold; ``info.status`` and ``info.fallback`` say
@@ -80,7 +93,6 @@ from mimo_cmp.controllers.mpc.formulation import MPCSettings
 from mimo_cmp.controllers.mpc.nmpc import (
     DEFAULT_NMPC_DISTURBANCE,
     DEFAULT_SMOOTH_FLOW,
-    NMPC_KF_Q_D,
     NMPC_KF_Q_P,
     AdmissibleReferences,
     filter_noise,
@@ -88,7 +100,8 @@ from mimo_cmp.controllers.mpc.nmpc import (
 from mimo_cmp.plants.linear import LinearModel
 from mimo_cmp.plants.params import HeadParams, Plant
 
-__all__ = ["DEFAULT_DAQP_SETTINGS", "RTINMPC", "RTIStepInfo"]
+__all__ = ["DEFAULT_DAQP_SETTINGS", "DEFAULT_DISTURBANCE_HOLD", "DEFAULT_DISTURBANCE_RELEASE", "RTINMPC", "RTIStepInfo",
+           "RTI_KF_Q_D"]
 
 N_U = 4
 N_WALL = 3
@@ -99,6 +112,17 @@ DEFAULT_DAQP_SETTINGS = {"primal_tol": 1e-6, "dual_tol": 1e-12, "iter_limit": 10
 _INF = 1e30
 #: a returned plan that violates a hard limit by more than this is rejected, V
 _CHECK_TOL = 1e-2
+#: a change of the (admissible) set pressures larger than this starts a disturbance hold, kPa
+_SETPOINT_TOL = 1e-6
+#: at the first sample, set pressures farther than this from the start pressures are a set-point step, kPa
+#: (about 7 sensor-noise standard deviations)
+_START_TOL = 0.1
+#: default :attr:`RTINMPC.disturbance_hold` and :attr:`RTINMPC.disturbance_release`, s (``docs/mpc.md``: why)
+DEFAULT_DISTURBANCE_HOLD = 0.2
+DEFAULT_DISTURBANCE_RELEASE = 0.1
+#: default ``kf_q_d`` of the real-time NMPC, kPa^2 per sample in pressure units: faster than the converged
+#: NMPC's :data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_D`, which has no disturbance hold (``docs/mpc.md``)
+RTI_KF_Q_D = 3.0
 #: DAQP's constraint-state bits (warm start): active, and active at the lower bound
 _ACTIVE, _LOWER = 1, 2
 
@@ -128,11 +152,12 @@ class RTIStepInfo(LoopedStepInfo):
 class _Member:
     """Per-run state: estimator, linearisation trajectory, prepared QP, last plan, warm start."""
 
-    __slots__ = ("M", "St", "Ub", "Xb", "age", "ekf", "last_qp", "plan", "prep", "sense", "slack", "t_feedback",
-                 "t_prep", "u_prev")
+    __slots__ = ("M", "St", "Ub", "Xb", "age", "ekf", "last_qp", "plan", "prep", "r_last", "sense", "since_change",
+                 "slack", "t_feedback", "t_prep", "u_prev")
 
     def __init__(self):
         self.plan, self.age, self.sense, self.prep, self.slack = None, 0, None, None, np.nan
+        self.r_last, self.since_change = None, np.full(N_U, np.inf)
         self.St = self.M = self.last_qp = None
         self.t_feedback = self.t_prep = 0.0
 
@@ -155,11 +180,20 @@ class RTINMPC(LoopedController):
     kf_q_x, kf_q_d, kf_r :
         The extended Kalman filter's process noise of the model states, the disturbance's
         random-walk variance *in pressure units* (kPa^2 per sample; for the input model
-        divided by the square of the valve gain; default
-        :data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_D`) and the measurement noise variance (kPa^2).
+        divided by the square of the valve gain; default :data:`RTI_KF_Q_D`, with the disturbance hold;
+        the converged NMPC's is :data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_D`) and the measurement
+        noise variance (kPa^2).
     kf_q_p : float, kPa^2
         The filter's process noise of the chamber pressures, per sample (default
         :data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_P`).
+    disturbance_hold : float, s
+        After the set pressure of a zone changes, that zone's disturbance estimate is held (its
+        Kalman correction not applied; the states are still corrected) for this long, so that the
+        model error of a fast transient is not read as a disturbance (default
+        :data:`DEFAULT_DISTURBANCE_HOLD`; 0: never held, the plain EKF, ``disturbance_release`` unused).
+    disturbance_release : float, s
+        After the hold, the correction's weight rises linearly from 0 to 1 over this long
+        (default :data:`DEFAULT_DISTURBANCE_RELEASE`).
     n_substeps : int
         RK4 steps per sample in the prediction.
     smooth_flow : float or None, cm^3/s
@@ -173,15 +207,18 @@ class RTINMPC(LoopedController):
     name = "nmpc_rti"
     capabilities = Capabilities(batched=False, settings=DRIVER_SETTINGS, cost="moderate")
 
-    def __init__(self, *, head=None, horizon=20, kf_q_p=NMPC_KF_Q_P, n_substeps=1, smooth_flow=DEFAULT_SMOOTH_FLOW,
+    def __init__(self, *, head=None, horizon=20, kf_q_p=NMPC_KF_Q_P, disturbance_hold=DEFAULT_DISTURBANCE_HOLD,
+                 disturbance_release=DEFAULT_DISTURBANCE_RELEASE, n_substeps=1, smooth_flow=DEFAULT_SMOOTH_FLOW,
                  solver_settings=None, dt=0.01, u_min=0.0, u_max=10.0, **settings):
         super().__init__(dt=dt, u_min=u_min, u_max=u_max)
+        self.disturbance_hold = validation.nonnegative("disturbance_hold", disturbance_hold, unit="s")
+        self.disturbance_release = validation.nonnegative("disturbance_release", disturbance_release, unit="s")
         unknown = set(settings) - set(MPCSettings.__dataclass_fields__)
         if unknown:
             raise ValueError(f"unknown RTI NMPC hyperparameter(s) {sorted(unknown)}; "
                              f"known: {sorted(MPCSettings.__dataclass_fields__)}")
         settings.setdefault("disturbance", DEFAULT_NMPC_DISTURBANCE)
-        settings.setdefault("kf_q_d", NMPC_KF_Q_D)
+        settings.setdefault("kf_q_d", RTI_KF_Q_D)
         self.settings = MPCSettings(horizon=horizon, **settings)
         self.kf_q_p = validation.nonnegative("kf_q_p", kf_q_p, unit="kPa^2")
         if head is None:
@@ -210,7 +247,9 @@ class RTINMPC(LoopedController):
         return own + tuple(f for f in MPCSettings.__dataclass_fields__ if f not in own)
 
     def hyperparameters(self):
-        return {"head": self.head, "horizon": self.settings.horizon, "kf_q_p": self.kf_q_p, "n_substeps": self.n_substeps,
+        return {"head": self.head, "horizon": self.settings.horizon, "kf_q_p": self.kf_q_p,
+                "disturbance_hold": self.disturbance_hold, "disturbance_release": self.disturbance_release,
+                "n_substeps": self.n_substeps,
                 "smooth_flow": self.smooth_flow, "solver_settings": dict(self.solver_settings), "dt": self.dt,
                 "u_min": self.u_min, "u_max": self.u_max,
                 **{k: v for k, v in self.settings.to_dict().items() if k != "horizon"}}
@@ -221,6 +260,7 @@ class RTINMPC(LoopedController):
         return {"scheme": "real-time iteration: one Gauss-Newton SQP step per sample, multiple shooting, condensed",
                 "prediction": self.model.describe(), "qp": "DAQP on the least-distance form (LAPACK factorisation)",
                 "estimator": "extended Kalman filter, disturbance model " + self.settings.disturbance,
+                "disturbance_hold": {"hold_s": self.disturbance_hold, "release_s": self.disturbance_release},
                 "sensitivities": self._eval.describe(), "estimator_sensitivities": self.model.evaluator(1).describe()}
 
     def _designed(self) -> bool:
@@ -484,8 +524,10 @@ class RTINMPC(LoopedController):
         ekf = m.ekf
         # --- feedback: innovation, QP vectors, solve, first command
         x_prior, d_prior = ekf.x_prior, ekf.d_prior
-        x_hat, d_hat = ekf.correct(y)  # the gain was computed in the preparation; the estimate made physical
         r_adm, clipped = self._refs(r)
+        weight = self._disturbance_weight(m, r_adm)
+        # the gain was computed in the preparation; the estimate made physical
+        x_hat, d_hat = ekf.correct(y, disturbance_weight=weight)
         xi = np.concatenate([x_hat - x_prior, d_hat - d_prior])
         if prep is None:  # the preparation failed (see _prepare_safely): no QP this sample
             wsol, lam, status, iters, vU = None, None, "error", 0, None
@@ -538,6 +580,22 @@ class RTINMPC(LoopedController):
         t2 = time.perf_counter()
         m.t_feedback, m.t_prep = t1 - t0, t2 - t1
         return MemberStep(u, status, fallback, iters, t2 - t0, slack, clipped)
+
+    def _disturbance_weight(self, m, r_adm):
+        """Weight of the disturbance's correction this sample: 0 for :attr:`disturbance_hold` s after the set
+        pressures change, then rising linearly to 1 over :attr:`disturbance_release` s."""
+        if self.disturbance_hold == 0.0:  # no hold, no release: the plain EKF
+            return 1.0
+        if m.r_last is None:  # the first sample: a step where the set pressures are away from the start
+            changed = np.abs(r_adm - self.model.output(m.ekf.x_prior, m.ekf.d_prior)) > _START_TOL
+        else:
+            changed = np.abs(r_adm - m.r_last) > _SETPOINT_TOL
+        m.r_last = r_adm.copy()
+        m.since_change[changed] = 0.0
+        t = m.since_change.copy()
+        m.since_change += self.dt
+        ramp = (t - self.disturbance_hold + self.dt) / (self.disturbance_release + self.dt)
+        return np.clip(np.where(t < self.disturbance_hold, 0.0, ramp), 0.0, 1.0)
 
     def _valid(self, U, u_prev):
         """The plan respects the command and rate limits (to :data:`_CHECK_TOL`) and is finite."""
