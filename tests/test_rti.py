@@ -278,3 +278,5 @@ def test_disturbance_hold_is_offset_free_and_leaves_events_alone(dh, default_pla
         RTINMPC(head=dh, disturbance_hold=-0.1)
     with pytest.raises(ValueError, match="disturbance_release"):
         RTINMPC(head=dh, disturbance_release=float("nan"))
+    with pytest.raises(ValueError, match="hold_min_step"):
+        RTINMPC(head=dh, hold_min_step=0.0)

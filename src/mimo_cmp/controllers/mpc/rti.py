@@ -81,6 +81,7 @@ from scipy.linalg import blas as _blas
 from scipy.linalg import lapack as _lapack
 
 from mimo_cmp import validation
+from mimo_cmp.units import psi_to_kpa
 from mimo_cmp.controllers.base import (
     Capabilities,
     LoopedController,
@@ -112,14 +113,13 @@ DEFAULT_DAQP_SETTINGS = {"primal_tol": 1e-6, "dual_tol": 1e-12, "iter_limit": 10
 _INF = 1e30
 #: a returned plan that violates a hard limit by more than this is rejected, V
 _CHECK_TOL = 1e-2
-#: a change of the (admissible) set pressures larger than this starts a disturbance hold, kPa
-_SETPOINT_TOL = 1e-6
-#: at the first sample, set pressures farther than this from the start pressures are a set-point step, kPa
-#: (about 7 sensor-noise standard deviations)
-_START_TOL = 0.1
 #: default :attr:`RTINMPC.disturbance_hold` and :attr:`RTINMPC.disturbance_release`, s (``docs/mpc.md``: why)
 DEFAULT_DISTURBANCE_HOLD = 0.2
 DEFAULT_DISTURBANCE_RELEASE = 0.1
+#: default :attr:`RTINMPC.hold_min_step`, kPa (0.4 psi): a zone's set-point step at least this large starts a hold;
+#: smaller steps, and the 0.125 psi stairs of a ramped recipe, do not (their transients are short, and a hold would
+#: only delay the correction of the model error)
+DEFAULT_HOLD_MIN_STEP = psi_to_kpa(0.4)
 #: default ``kf_q_d`` of the real-time NMPC, kPa^2 per sample in pressure units: faster than the converged
 #: NMPC's :data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_D`, which has no disturbance hold (``docs/mpc.md``)
 RTI_KF_Q_D = 3.0
@@ -194,6 +194,9 @@ class RTINMPC(LoopedController):
     disturbance_release : float, s
         After the hold, the correction's weight rises linearly from 0 to 1 over this long
         (default :data:`DEFAULT_DISTURBANCE_RELEASE`).
+    hold_min_step : float, kPa
+        Smallest change of a zone's set pressure (from one sample to the next; at the first sample:
+        from the start pressure) that starts a hold (default :data:`DEFAULT_HOLD_MIN_STEP`, 0.4 psi).
     n_substeps : int
         RK4 steps per sample in the prediction.
     smooth_flow : float or None, cm^3/s
@@ -208,11 +211,12 @@ class RTINMPC(LoopedController):
     capabilities = Capabilities(batched=False, settings=DRIVER_SETTINGS, cost="moderate")
 
     def __init__(self, *, head=None, horizon=20, kf_q_p=NMPC_KF_Q_P, disturbance_hold=DEFAULT_DISTURBANCE_HOLD,
-                 disturbance_release=DEFAULT_DISTURBANCE_RELEASE, n_substeps=1, smooth_flow=DEFAULT_SMOOTH_FLOW,
+                 disturbance_release=DEFAULT_DISTURBANCE_RELEASE, hold_min_step=DEFAULT_HOLD_MIN_STEP, n_substeps=1, smooth_flow=DEFAULT_SMOOTH_FLOW,
                  solver_settings=None, dt=0.01, u_min=0.0, u_max=10.0, **settings):
         super().__init__(dt=dt, u_min=u_min, u_max=u_max)
         self.disturbance_hold = validation.nonnegative("disturbance_hold", disturbance_hold, unit="s")
         self.disturbance_release = validation.nonnegative("disturbance_release", disturbance_release, unit="s")
+        self.hold_min_step = validation.positive("hold_min_step", hold_min_step, unit="kPa")
         unknown = set(settings) - set(MPCSettings.__dataclass_fields__)
         if unknown:
             raise ValueError(f"unknown RTI NMPC hyperparameter(s) {sorted(unknown)}; "
@@ -249,6 +253,7 @@ class RTINMPC(LoopedController):
     def hyperparameters(self):
         return {"head": self.head, "horizon": self.settings.horizon, "kf_q_p": self.kf_q_p,
                 "disturbance_hold": self.disturbance_hold, "disturbance_release": self.disturbance_release,
+                "hold_min_step": self.hold_min_step,
                 "n_substeps": self.n_substeps,
                 "smooth_flow": self.smooth_flow, "solver_settings": dict(self.solver_settings), "dt": self.dt,
                 "u_min": self.u_min, "u_max": self.u_max,
@@ -260,7 +265,8 @@ class RTINMPC(LoopedController):
         return {"scheme": "real-time iteration: one Gauss-Newton SQP step per sample, multiple shooting, condensed",
                 "prediction": self.model.describe(), "qp": "DAQP on the least-distance form (LAPACK factorisation)",
                 "estimator": "extended Kalman filter, disturbance model " + self.settings.disturbance,
-                "disturbance_hold": {"hold_s": self.disturbance_hold, "release_s": self.disturbance_release},
+                "disturbance_hold": {"hold_s": self.disturbance_hold, "release_s": self.disturbance_release,
+                                     "min_step_kpa": self.hold_min_step},
                 "sensitivities": self._eval.describe(), "estimator_sensitivities": self.model.evaluator(1).describe()}
 
     def _designed(self) -> bool:
@@ -582,14 +588,15 @@ class RTINMPC(LoopedController):
         return MemberStep(u, status, fallback, iters, t2 - t0, slack, clipped)
 
     def _disturbance_weight(self, m, r_adm):
-        """Weight of the disturbance's correction this sample: 0 for :attr:`disturbance_hold` s after the set
-        pressures change, then rising linearly to 1 over :attr:`disturbance_release` s."""
+        """Weight of each zone's disturbance correction this sample: 0 for :attr:`disturbance_hold` s after the
+        zone's set pressure steps by :attr:`hold_min_step` or more, then rising linearly to 1 over
+        :attr:`disturbance_release` s."""
         if self.disturbance_hold == 0.0:  # no hold, no release: the plain EKF
             return 1.0
         if m.r_last is None:  # the first sample: a step where the set pressures are away from the start
-            changed = np.abs(r_adm - self.model.output(m.ekf.x_prior, m.ekf.d_prior)) > _START_TOL
+            changed = np.abs(r_adm - self.model.output(m.ekf.x_prior, m.ekf.d_prior)) >= self.hold_min_step
         else:
-            changed = np.abs(r_adm - m.r_last) > _SETPOINT_TOL
+            changed = np.abs(r_adm - m.r_last) >= self.hold_min_step
         m.r_last = r_adm.copy()
         m.since_change[changed] = 0.0
         t = m.since_change.copy()
