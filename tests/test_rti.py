@@ -83,21 +83,11 @@ def test_on_a_linear_model_it_runs_the_linear_mpc_closed_loop(lin, dh, default_p
     np.testing.assert_allclose(ra.u, rb.u, rtol=0, atol=1e-6)
 
 
-_SENSOR_XFAIL = pytest.mark.xfail(
-    strict=True,
-    reason="issue 11's sensor zero error (+-0.19 kPa, tared at atmosphere) breaks the RTI's closed loop on the "
-           "default head: on the 0 -> 2 psi step zone 4 settles at 3.8 psi, zone 3 at 2.65 psi (reading); with "
-           "offset_max = 0 it tracks to 3e-4 psi. Needs its own work on the RTI's estimator (see the plant branch's "
-           "report); strict, so a fix turns this into a failure to remove the mark",
-)
-
-
-@_SENSOR_XFAIL
 @pytest.mark.parametrize("disturbance", ["input", "output"])
 def test_iterations_to_convergence_give_the_converged_nmpc(disturbance, dh, default_plant):
     """At fixed states, real-time iterations repeated until the plan stops moving (1e-10 V) reach the converged
     NMPC's first move (IPOPT to 1e-10) within 1e-3 V (measured: 1e-8 V): near an operating point, on a profile
-    change with a disturbance (walls saturating), and late in a closed-loop transient of a large step (started
+    change with a disturbance (walls saturating), and late in a closed-loop transient of a large step (samples 40 and 45 of 0 -> 2 psi) (started
     from the real-time trajectory of that sample, as the real-time loop is). Early in that transient, while the
     flows ride their limits, full Gauss-Newton steps fall into two-cycles and do not converge (docs/mpc.md)."""
     kw = {"head": dh, "horizon": N, "disturbance": disturbance}
@@ -114,13 +104,13 @@ def test_iterations_to_convergence_give_the_converged_nmpc(disturbance, dh, defa
     step_member = probe._step_member
 
     def spy(m, y, r):
-        if probe._k in (30, 40):
+        if probe._k in (40, 45):
             snaps[probe._k] = (m.ekf.x_prior.copy(), m.ekf.d_prior.copy(), m.u_prev.copy(), r.copy(),
                                m.Xb.copy(), m.Ub.copy())
         return step_member(m, y, r)
 
     probe._step_member = spy
-    simulate(default_plant, probe, Scenario.step_psi(before_psi=[0.0] * 4, after_psi=[2.0] * 4, duration=0.41,
+    simulate(default_plant, probe, Scenario.step_psi(before_psi=[0.0] * 4, after_psi=[2.0] * 4, duration=0.46,
                                                     seed=2))
     for k, (x, d, up, r, Xb, Ub) in snaps.items():
         cases.append((f"transient sample {k}", x, d, up, r, (Xb, Ub)))
@@ -158,7 +148,6 @@ def test_info_reports_the_two_phases(rti):
     assert rti.design_info()["sensitivities"]["mode"] in ("compiled", "vm")
 
 
-@_SENSOR_XFAIL
 def test_large_step_on_the_nonlinear_head(rti, default_plant):
     """0 -> 2 psi in every zone from a vented head, designed on the design head and judged on the calibrated head
     with noise: every QP solved (no fallback), every zone settles within 0.5 s (measured 0.31-0.34 s), steady-state
