@@ -136,7 +136,9 @@ def identify_mimo(plant: Plant | None = None, *, seed=0, kind="multisine", valid
        ``y_op`` the mean measured pressure over the ``pre`` samples.
     3. :func:`fit_arx`, then (``refine="oe"``) :func:`refine_output_error`.
     4. Validation on a fresh record (``validation_kind``, ``validation_seed``
-       default ``seed + 1000``, other noise seed): free-run fit per channel.
+       default ``seed + 1000``, other noise seed): free-run fit per channel, offset
+       by that record's own operating level (the mean of its ``pre`` samples less
+       ``y_op``: each run has its own sensor zero errors).
     5. ``check_coupling``: :func:`coupling_peaks` against the noise-free plant.
 
     Parameters
@@ -210,12 +212,14 @@ def identify_mimo(plant: Plant | None = None, *, seed=0, kind="multisine", valid
     arx, model = _fit(est, dt, u_op, y_op, timings, na=na, nb=nb, nk=nk, structure=structure, ridge=ridge,
                       refine=refine, max_nfev=max_nfev)
 
-    # validation: the model's own operating-point estimate is used on the fresh record too
+    # validation: a fresh experiment has its own operating level (the sensors' zero errors and drift differ
+    # from run to run): it is estimated from that record's own pre-excitation samples, as y_op was
+    level = val.y[:n_pre].mean(axis=0) - y_op
     y_est = model.simulate(est.u)
-    y_val = model.simulate(val.u)
+    y_val = model.simulate(val.u) + level
     fit_est = nrmse_fit(est.y[n_pre:], y_est[n_pre:])
     fit_val = nrmse_fit(val.y[n_pre:], y_val[n_pre:])
-    fit_val_arx = nrmse_fit(val.y[n_pre:], arx.simulate(val.u)[n_pre:])
+    fit_val_arx = nrmse_fit(val.y[n_pre:], arx.simulate(val.u)[n_pre:] + level)
     coupling, steps = [], None
     if check_coupling:
         t0 = time.perf_counter()
