@@ -32,6 +32,13 @@ IAE / ISE
     ``int |r - y| dt`` (kPa s) and ``int (r - y)^2 dt`` (kPa^2 s).
 control effort
     Total variation of the command, ``sum |u_k - u_(k-1)|`` (V): valve travel.
+detections and interventions
+    A safety supervisor (:mod:`mimo_cmp.safety`) reports per-zone flags in ``SimResult.flags``:
+    detections ``det_*`` (latched while the zone is at fault) and interventions ``act_*``.
+    :func:`flag_samples` counts the samples on which a zone carries any of a set of flags,
+    :func:`alarm_samples` the samples on which any zone carries a detection (a false alarm
+    on a run without faults), :func:`detection_delay` the time from the start of a fault to
+    the first detection. A result without flags (a bare controller) counts 0 and has no delay.
 """
 
 from __future__ import annotations
@@ -359,3 +366,87 @@ def event_response(res, nominal, *, t_event, band_psi=DEFAULT_BAND_PSI, signal="
     rec = np.where(last_out < 0, 0.0,
                    np.where(last_out + 1 < n, t_seg[np.minimum(last_out + 1, n - 1)], np.inf))
     return {"peak_dev_kpa": np.max(dev, axis=0), "recovery_time_s": rec, "iae_dev_kpa_s": np.sum(dev, axis=0) * res.dt}
+
+
+# --- detections and interventions of a safety supervisor (docs/safety.md) ------------------------------------------
+
+#: prefixes of the supervisor's flags: detections, interventions
+DETECTION_PREFIX, INTERVENTION_PREFIX = "det_", "act_"
+
+
+def _flag_names(res, names, prefix):
+    if names is None:
+        return sorted(n for n in res.flags if n.startswith(prefix))
+    unknown = [n for n in names if n not in res.flags]
+    if unknown and res.flags:
+        raise KeyError(f"flags {unknown} are not in the result; it has {sorted(res.flags)}")
+    return [n for n in names if n in res.flags]
+
+
+def _any_flag(res, names, prefix):
+    """(n, [B,] 4) bool: any of the flags ``names`` (default: every flag starting with ``prefix``)."""
+    names = _flag_names(res, names, prefix)
+    out = np.zeros(res.y.shape, dtype=bool)
+    for n in names:
+        out |= np.asarray(res.flags[n], dtype=bool)
+    return out
+
+
+def flag_samples(res, names=None, *, prefix=DETECTION_PREFIX, t0=None, t1=None):
+    """Samples on which each zone carries any of the flags ``names``.
+
+    Parameters
+    ----------
+    res : SimResult
+    names : sequence of str, optional
+        Flag names (default: every flag of the result starting with ``prefix``).
+    prefix : str
+        ``"det_"`` (detections, default) or ``"act_"`` (interventions).
+    t0, t1 : float, s, optional
+        Segment (default the whole run).
+
+    Returns
+    -------
+    (4,) or (B, 4) int ndarray
+        0 for a result without such flags.
+    """
+    i0, i1 = _span(res, t0, t1)
+    return np.sum(_any_flag(res, names, prefix)[i0:i1], axis=0)
+
+
+def alarm_samples(res, names=None, *, prefix=DETECTION_PREFIX, t0=None, t1=None):
+    """Samples on which *any* zone carries any of the flags ``names`` (int, or (B,) for a batch).
+
+    On a run without faults every such sample is a false alarm.
+    """
+    i0, i1 = _span(res, t0, t1)
+    return np.sum(np.any(_any_flag(res, names, prefix)[i0:i1], axis=-1), axis=0)
+
+
+def detection_delay(res, t_start, names=None, *, zones=None):
+    """Time from ``t_start`` to the first detection, s.
+
+    Parameters
+    ----------
+    res : SimResult
+    t_start : float, s
+        Start of the fault.
+    names : sequence of str, optional
+        Detection flags (default every ``det_*`` flag of the result).
+    zones : sequence of int, optional
+        Zones (1-based) whose detections count (default all).
+
+    Returns
+    -------
+    float or (B,) ndarray, s
+        Sample time of the first detection at or after ``t_start``, minus ``t_start``; ``inf`` when
+        there is none (and for a result without flags).
+    """
+    i0, _ = _span(res, t_start, None)
+    hit = _any_flag(res, names, DETECTION_PREFIX)[i0:]
+    if zones is not None:
+        hit = hit[..., [validation.integer("zone", z, lo=1, hi=4) - 1 for z in zones]]
+    hit = np.any(hit, axis=-1)
+    first = np.argmax(hit, axis=0)
+    t = res.t[i0:] - t_start
+    return np.where(np.any(hit, axis=0), t[first], np.inf)

@@ -55,6 +55,15 @@ command, ``r_du = 0.5 /V^2`` on moves, rate limit 1 V per sample, soft limits
 ``p_max`` or a profile with more than 0.5 psi between neighbours is not
 tracked: the MPCs go to the closest admissible pressures (by design).
 
+Supervised variants
+-------------------
+Every registered name with the suffix :data:`SUPERVISED_SUFFIX` (``"pi_paper_t2+sup"``), or
+``make(name, head, supervised=True)``, is that controller wrapped in the safety supervisor
+(:class:`~mimo_cmp.safety.Supervisor`), whose observer runs the same design head (a Plant is
+needed: ``TypeError`` for a LinearModel). Its wall and pressure limits (``dp_max``, ``p_max``,
+kPa) are overrides like the MPCs'; a supervised MPC passes them to the MPC as well.
+:func:`known_names` lists every name :func:`make` accepts.
+
 ``nmpc`` (:class:`~mimo_cmp.controllers.mpc.nmpc.NMPC`) predicts with the
 design head's nonlinear equations (smooth flow limit), with the same weights
 and limits, N = 10 and IPOPT (warm-started). It needs a head: given a
@@ -79,7 +88,7 @@ from mimo_cmp.units import psi_to_kpa
 
 __all__ = ["REGISTRY", "DESIGN_P_OP_PSI", "MID_P_OP_PSI", "OMEGA_C", "MPC_SETTINGS", "MPC_BACKENDS", "CACHE_SIZE",
            "design_head", "design_model", "design_model_for", "make", "sequential_gains", "supports_overrides",
-           "clear_cache", "midpoint_decouplers"]
+           "clear_cache", "midpoint_decouplers", "SUPERVISED_SUFFIX", "known_names", "split_supervised"]
 
 #: Operating point of the design linearisation, psi.
 DESIGN_P_OP_PSI = (1.5, 1.5, 1.5, 1.5)
@@ -243,9 +252,28 @@ def _nmpc(plant_or_model, dt=0.01, **overrides):
     return NMPC(head=plant_or_model, dt=dt, **overrides).design()
 
 
+#: Suffix of the supervised variant of a registered controller (:class:`~mimo_cmp.safety.Supervisor`).
+SUPERVISED_SUFFIX = "+sup"
+#: The overrides a supervisor takes (kPa): its interlock's limits.
+_SUPERVISOR_OVERRIDES = ("dp_max", "p_max")
+
+
+def split_supervised(name) -> tuple:
+    """``(registered name, supervised)`` of a name: ``"lqi+sup"`` -> ``("lqi", True)``."""
+    if isinstance(name, str) and name.endswith(SUPERVISED_SUFFIX):
+        return name[: -len(SUPERVISED_SUFFIX)], True
+    return name, False
+
+
+def known_names() -> list:
+    """Every name :func:`make` accepts: the registered controllers, then their supervised variants."""
+    return list(REGISTRY) + [n + SUPERVISED_SUFFIX for n in REGISTRY]
+
+
 def supports_overrides(name) -> bool:
-    """Whether :func:`make` accepts hyperparameter overrides for ``name`` (the MPC family)."""
-    return name in MPC_BACKENDS or name == "nmpc"
+    """Whether :func:`make` accepts hyperparameter overrides for ``name`` (the MPC family, supervised variants)."""
+    base, supervised = split_supervised(name)
+    return supervised or base in MPC_BACKENDS or base == "nmpc"
 
 
 #: name -> factory(plant_or_model, dt) -> designed Controller
@@ -278,6 +306,7 @@ def design_model_for(name, plant_or_model):
 
     With it, ``clone(make(name, p)).design(design_model_for(name, p))`` rebuilds the design.
     """
+    name = split_supervised(name)[0]
     if name not in REGISTRY:
         raise KeyError(f"unknown controller {name!r}; registered: {', '.join(REGISTRY)}")
     op = DESIGN_OP_PSI[name]
@@ -303,27 +332,33 @@ def midpoint_decouplers(dh):
     return out
 
 
-def make(name, plant_or_model, dt=0.01, **overrides):
+def make(name, plant_or_model, dt=0.01, *, supervised=False, **overrides):
     """Build the registered controller ``name`` (``KeyError`` lists the names).
 
     Parameters
     ----------
     name : str
-        Registry name.
+        Registry name, optionally with :data:`SUPERVISED_SUFFIX`.
     plant_or_model : Plant or LinearModel
         What the controller is designed on (see the module docstring).
     dt : float, s
         Sample time.
+    supervised : bool
+        Wrap it in the safety supervisor (as the suffix does); its observer runs ``plant_or_model``.
     **overrides
         Only for the model predictive controllers (:data:`MPC_BACKENDS` and ``nmpc``):
-        hyperparameters over :data:`MPC_SETTINGS`, e.g. ``dp_max=`` (kPa). Any other
-        controller given overrides raises ``TypeError``.
+        hyperparameters over :data:`MPC_SETTINGS`, e.g. ``dp_max=`` (kPa); and for supervised
+        variants ``dp_max`` and ``p_max`` (kPa, the interlock's limits). Any other controller
+        given overrides raises ``TypeError``.
 
     Returns
     -------
     Controller
-        Designed, with ``name`` set.
+        Designed, with ``name`` set (``"<name>+sup"`` when supervised).
     """
+    base, suffixed = split_supervised(name)
+    if suffixed or supervised:
+        return _make_supervised(base, plant_or_model, dt, overrides)
     try:
         factory = REGISTRY[name]
     except KeyError:
@@ -333,4 +368,22 @@ def make(name, plant_or_model, dt=0.01, **overrides):
                         f"{', '.join([*MPC_BACKENDS, 'nmpc'])}")
     ctrl = factory(plant_or_model, dt, **overrides)
     ctrl.name = name
+    return ctrl
+
+
+def _make_supervised(base, plant_or_model, dt, overrides):
+    """``base`` built by :func:`make` and wrapped in a :class:`~mimo_cmp.safety.Supervisor` on the same head."""
+    from mimo_cmp.safety import Supervisor
+
+    if base not in REGISTRY:
+        raise KeyError(f"unknown controller {base!r}; registered: {', '.join(REGISTRY)}")
+    if not isinstance(plant_or_model, Plant):
+        raise TypeError("a supervised controller's observer runs the design head's equations: give a Plant "
+                        f"(design head), not a {type(plant_or_model).__name__}")
+    sup_kw = {k: overrides[k] for k in _SUPERVISOR_OVERRIDES if k in overrides}
+    inner_kw = dict(overrides) if supports_overrides(base) else {
+        k: v for k, v in overrides.items() if k not in _SUPERVISOR_OVERRIDES}
+    inner = make(base, plant_or_model, dt, **inner_kw)
+    ctrl = Supervisor(controller=inner, head=plant_or_model, **sup_kw)
+    ctrl.name = base + SUPERVISED_SUFFIX
     return ctrl

@@ -30,7 +30,9 @@ Groups (``docs/scenarios.md`` explains each one, its purpose and its parameters)
 ``fault``
     A sensor freeze (chamber 2) and a valve stick (chamber 1), each for 1 s while the
     chamber is asked to move 1.5 -> 1.8 psi, and a 0.3 s sensor dropout (chamber 3) at
-    a hold.
+    a hold; then (appended, :data:`NEW_FAULTS`) at a uniform 1.5 psi hold from 1 s: a sensor
+    bias step (chamber 2 reads 0.6 psi low), a sensor drift (chamber 3's reading falls at
+    0.5 psi/s), a noise burst (chamber 4's noise x 20 for 1 s) and a 0.5 s loss of the supply.
 
 Seeds: the ``i``-th scenario of :func:`suite` gets the noise seed ``seed + i`` (and
 repetition ``k`` of it ``seed + i + 1000 k``, :func:`seeds_of`), so the suite is fully
@@ -50,10 +52,12 @@ from mimo_cmp.units import psi_to_kpa
 
 __all__ = ["SuiteScenario", "GROUPS", "DURATION_S", "EVENT_TIME_S", "single_chamber_step", "uniform_step",
            "profile_step", "recipe", "disturbance_scenarios", "fault_scenarios", "suite", "seeds_of",
-           "nominal_twin", "REPEAT_SEED_STRIDE"]
+           "nominal_twin", "REPEAT_SEED_STRIDE", "NEW_FAULTS", "NOMINAL_GROUPS"]
 
 #: the groups, in the order of the tables
 GROUPS = ("single", "uniform", "profile", "recipe", "disturbance", "fault")
+#: the groups without events: a safety supervisor must never alarm on them (docs/safety.md)
+NOMINAL_GROUPS = ("single", "uniform", "profile", "recipe")
 #: Length of every scenario of the suite, s (one length, so that a controller runs the suite in one batch).
 DURATION_S = 4.0
 #: When the disturbances and faults start, s.
@@ -71,6 +75,18 @@ RECIPE = {"level_psi": 1.5, "ramp_up_s": (0.0, 0.6), "profile_at_s": 1.2, "profi
           "ramp_down_s": (2.6, 3.2), "ramp_steps": 12}
 #: Stride between the noise seeds of repetitions of one scenario.
 REPEAT_SEED_STRIDE = 1000
+#: The faults appended to the suite by issue 13 (after the first three, so that every older scenario keeps
+#: its noise seed), all at a uniform 1.5 psi hold from :data:`EVENT_TIME_S`. Sizes are chosen to threaten
+#: the walls (0.5 psi allowance at a uniform hold) if nothing notices: a bias of -0.6 psi makes a loop hold
+#: the true pressure 0.6 psi above its neighbours; the drift gets there 1.2 s after it starts; the burst
+#: (x 20: 0.04 psi rms) is 10-20x the steady-state errors the paper reports; the supply loss vents every
+#: chamber (no regulator can fill) for 0.5 s, and every integrator winds while it lasts.
+NEW_FAULTS = {
+    "fault_sensor_bias_c2": {"chamber": 2, "bias_psi": -0.6},
+    "fault_sensor_drift_c3": {"chamber": 3, "rate_psi_per_s": -0.5},
+    "fault_noise_burst_c4": {"chamber": 4, "factor": 20.0, "duration_s": 1.0},
+    "fault_supply_loss": {"duration_s": 0.5},
+}
 
 
 @dataclass(frozen=True, eq=False)
@@ -271,7 +287,12 @@ def disturbance_scenarios(*, seed=0, duration=DURATION_S, dt=0.01, t_event=EVENT
 
 
 def fault_scenarios(*, seed=0, duration=DURATION_S, dt=0.01, t_event=EVENT_TIME_S) -> list:
-    """Sensor freeze (chamber 2) and valve stick (chamber 1) during a 1.5 -> 1.8 psi move; sensor dropout."""
+    """The fault group: freeze, dropout, valve stick, then bias, drift, noise burst, supply loss.
+
+    Sensor freeze (chamber 2) and valve stick (chamber 1) during a 1.5 -> 1.8 psi move; sensor dropout
+    (chamber 3) at a hold; then the faults of :data:`NEW_FAULTS` at a uniform 1.5 psi hold (in this order,
+    appended so that the older entries keep their seeds).
+    """
     from mimo_cmp.sim.events import SensorDropout, SensorFreeze, ValveStick
 
     t_move, t_end = t_event + 0.2, t_event + 1.0
@@ -291,6 +312,33 @@ def fault_scenarios(*, seed=0, duration=DURATION_S, dt=0.01, t_event=EVENT_TIME_
                         [ValveStick(chamber=1, t_start=t_event, t_end=t_end)], focus_zone=1, seed=seed,
                         duration=duration, dt=dt, step=(t_move, 1, 1.8),
                         params={"chamber": 1, "fault_s": [t_event, t_end]}),
+    ] + _new_faults(seed=seed, duration=duration, dt=dt, t_event=t_event)
+
+
+def _new_faults(*, seed, duration, dt, t_event):
+    """The entries of :data:`NEW_FAULTS` (bias, drift, noise burst, supply loss), in that order."""
+    from mimo_cmp.sim.events import NoiseBurst, SensorBias, SensorDrift, SupplyLoss
+
+    kw = {"seed": seed, "duration": duration, "dt": dt}
+    b, d, n, s = (NEW_FAULTS[k] for k in NEW_FAULTS)
+    return [
+        _event_scenario("fault_sensor_bias_c2", "fault",
+                        f"chamber 2 reads {b['bias_psi']:g} psi off (bias step) from 1 s, uniform 1.5 psi",
+                        [SensorBias(chamber=b["chamber"], t_start=t_event, bias=psi_to_kpa(b["bias_psi"]))],
+                        focus_zone=b["chamber"], params={**b, "fault_s": [t_event, duration]}, **kw),
+        _event_scenario("fault_sensor_drift_c3", "fault",
+                        f"chamber 3's reading drifts at {d['rate_psi_per_s']:g} psi/s from 1 s, uniform 1.5 psi",
+                        [SensorDrift(chamber=d["chamber"], t_start=t_event, rate=psi_to_kpa(d["rate_psi_per_s"]))],
+                        focus_zone=d["chamber"], params={**d, "fault_s": [t_event, duration]}, **kw),
+        _event_scenario("fault_noise_burst_c4", "fault",
+                        f"chamber 4's sensor noise x {n['factor']:g} over 1-2 s, uniform 1.5 psi",
+                        [NoiseBurst(chamber=n["chamber"], t_start=t_event, t_end=t_event + n["duration_s"],
+                                    factor=n["factor"])],
+                        focus_zone=n["chamber"], params={**n, "fault_s": [t_event, t_event + n["duration_s"]]}, **kw),
+        _event_scenario("fault_supply_loss", "fault",
+                        f"supply lost over 1-{t_event + s['duration_s']:g} s (no regulator can fill), uniform 1.5 psi",
+                        [SupplyLoss(t_start=t_event, t_end=t_event + s["duration_s"])], focus_zone=4,
+                        params={**s, "fault_s": [t_event, t_event + s["duration_s"]]}, **kw),
     ]
 
 

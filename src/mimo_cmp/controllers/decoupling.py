@@ -360,6 +360,10 @@ class PrecompensatedPI(IntegralSeparationPI):
         umax = max(abs(self.u_min), abs(self.u_max))
         self._ibound = np.abs(Minv) @ np.full(M.shape[0], umax) * 1.05
         self._Minv = Minv
+        # steady-state gain of the decoupled loops on the design model, (k, k): the loop demands that
+        # hold set values r' are Q^-1 r' (Q = I for exact steady-state decoupling)
+        Q = W @ decoupled.dcgain() if decoupled is not None else np.eye(W.shape[0])
+        self._Qinv = np.linalg.inv(Q)
         return self
 
     def _require_design(self):
@@ -400,6 +404,11 @@ class PrecompensatedPI(IntegralSeparationPI):
         near = np.abs(el) <= self.integral_band(r @ self.W.T)
         integrate = near & ~blocked
         integ = self._integ
+        # outside the band the loop's integrator is frozen, but kept where it lets the loop come back
+        # into the band (IntegralSeparationPI.integral_hold_range, around the design hold demand)
+        rl = r @ self.W.T
+        h_lo, h_hi = self.integral_hold_range(rl, rl @ self._Qinv.T)
+        integ = np.where(near, integ, np.minimum(np.maximum(integ, h_lo), h_hi))
         if self._diagonal_loops:
             integrate &= ~vent
             integ = np.where(vent, 0.0, integ)

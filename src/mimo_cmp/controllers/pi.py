@@ -164,6 +164,30 @@ class IntegralSeparationPI(Controller):
         """Half-width ``eps(r)`` of the integral band, kPa, for set pressures ``r`` in kPa."""
         return np.maximum(self.separation * np.abs(r) / (1.0 + self.kp), psi_to_kpa(self.separation_abs))
 
+    def integral_hold_range(self, r, hold=None):
+        """Range ``[lo, hi]`` (kPa of demand) a frozen integrator is kept in while outside the band.
+
+        Parameters
+        ----------
+        r : (..., k) array_like, kPa
+            Set values of the loops.
+        hold : (..., k) array_like, kPa, optional
+            Integral demand that holds ``r`` at steady state on the design model (default ``r``:
+            the plain PI's loops have unit design gain, ``valve_gain`` kPa/V on ``K`` kPa/V).
+
+        Returns
+        -------
+        lo, hi : (..., k) ndarray, kPa
+            ``hold -+ (1 + Kp) eps(r) / separation``. With the integrator in this range, P plus the
+            frozen integrator settle (on the design model) at most the P-only offset
+            ``max(|r|, (1 + Kp) separation_abs / separation) / (1 + Kp)`` from ``r``, which is inside
+            the band because ``separation > 1``: a loop outside the band always comes back to it.
+        """
+        r = np.asarray(r, dtype=float)
+        hold = r if hold is None else np.asarray(hold, dtype=float)
+        half = (1.0 + self.kp) * self.integral_band(r) / self.separation
+        return hold - half, hold + half
+
     def step(self, y, r):
         y, r = self._check_io(y, r)
         if self._integ is None:  # integrator state: pressure demand, kPa
@@ -179,8 +203,11 @@ class IntegralSeparationPI(Controller):
         vent = r <= 0.0
         integrate &= ~vent
         u = np.where(vent, self.u_min, np.minimum(np.maximum(demand / self.valve_gain, self.u_min), self.u_max))
-        # the integrator update acts from the next sample on (forward Euler)
+        # the integrator update acts from the next sample on (forward Euler); outside the band it is
+        # frozen, but never beyond what lets the loop come back into the band (integral_hold_range)
+        h_lo, h_hi = self.integral_hold_range(r)
+        frozen = np.minimum(np.maximum(self._integ, np.where(near, -np.inf, h_lo)), np.where(near, np.inf, h_hi))
         self._integ = np.where(integrate, np.minimum(np.maximum(self._integ + self._kpki_dt * e, lo), hi),
-                               np.where(vent, 0.0, self._integ))
+                               np.where(vent, 0.0, frozen))
         self._info = PIStepInfo(saturated=~vent & ((demand <= lo) | (demand >= hi)), integrating=integrate)
         return u

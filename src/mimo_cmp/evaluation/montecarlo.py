@@ -48,6 +48,7 @@ from mimo_cmp.evaluation.parallel import BACKENDS, run_sweep
 from mimo_cmp.evaluation.perturb import DEFAULT_RANGES, plant_noise_seeds, sample_plants
 from mimo_cmp.evaluation.runs import SPEC_RESPONSE_TIME_S, SPEC_SSE_PSI, spec_rows
 from mimo_cmp.plants.params import Plant
+from mimo_cmp.scenarios import REPEAT_SEED_STRIDE
 from mimo_cmp.sim.scenario import Scenario
 from mimo_cmp.sim.simulator import simulate
 
@@ -75,7 +76,7 @@ BATCH_SIZE = 25
 PLANT_CAPS = {"moderate": 50, "slow": 10, "very_slow": 3}
 #: Columns of :func:`run`'s table, in order.
 COLUMNS = ["controller", "plant", "noise_seed", "response_time_s", "sse_psi", "overshoot_pct", "coupling_peak_psi",
-           "max_wall_dp_psi", "meets_spec"]
+           "max_wall_dp_psi", "meets_spec", "n_alarm_samples", "n_intervention_samples"]
 
 
 def default_scenario(*, duration=SCENARIO_DURATION_S, dt=0.01) -> Scenario:
@@ -139,9 +140,10 @@ def _plant_counts(names, n_plants, max_plants, costs):
 
 
 def _check_run_args(controllers, n_plants, batch_size, seed, backend, client, signal, scenario):
-    from mimo_cmp.registry import REGISTRY
+    from mimo_cmp.registry import known_names
 
-    names = validation.names("controllers", controllers, REGISTRY, what="registered controller name")
+    names = validation.names("controllers", controllers, known_names(),
+                             what="registered controller name (optionally with '+sup')")
     n_plants = validation.positive_int("n_plants", n_plants)
     batch_size = validation.positive_int("batch_size", batch_size)
     seed = validation.seed("seed", seed)
@@ -156,7 +158,8 @@ def _check_run_args(controllers, n_plants, batch_size, seed, backend, client, si
 
 
 def run(controllers, scenario=None, n_plants=200, *, seed=0, backend="joblib", n_jobs=-1, client=None,
-        batch_size=BATCH_SIZE, max_plants=None, ranges=None, design_plant=None, signal="measured", nominal=None):
+        batch_size=BATCH_SIZE, max_plants=None, ranges=None, design_plant=None, signal="measured", nominal=None,
+        noise_repeats=1):
     """Monte Carlo of registered controllers over perturbed heads.
 
     Parameters
@@ -191,6 +194,10 @@ def run(controllers, scenario=None, n_plants=200, *, seed=0, backend="joblib", n
     nominal : Plant, optional
         Centre of the uncertainty set (:func:`~mimo_cmp.evaluation.perturb.sample_plants`; default
         ``Plant.default()``).
+    noise_repeats : int
+        Noise seeds per plant (default 1): repetition ``k`` runs every plant again with its noise seed
+        plus ``k * REPEAT_SEED_STRIDE`` (:data:`mimo_cmp.scenarios.REPEAT_SEED_STRIDE`), so the same plants
+        are seen under ``noise_repeats`` independent noise sequences (e.g. a supervisor's false alarms).
 
     Returns
     -------
@@ -219,9 +226,11 @@ def run(controllers, scenario=None, n_plants=200, *, seed=0, backend="joblib", n
 
     heads = [p.head for p in sample_plants(n_plants, seed=seed, ranges=ranges, nominal=nominal)]
     seeds = plant_noise_seeds(n_plants, seed)
+    noise_repeats = validation.positive_int("noise_repeats", noise_repeats)
+    rep_seeds = [[s + REPEAT_SEED_STRIDE * k for s in seeds] for k in range(noise_repeats)]
     tasks = [(n, blobs[n], design_plant, scenario, heads[i:min(i + batch_size, counts[n])],
-              seeds[i:min(i + batch_size, counts[n])], i, signal, nominal)
-             for n in names for i in range(0, counts[n], batch_size)]
+              rs[i:min(i + batch_size, counts[n])], i, signal, nominal)
+             for n in names for rs in rep_seeds for i in range(0, counts[n], batch_size)]
     # the capped controllers are the slow ones: start their tasks first (smallest cap first) so that
     # no long task is left for the end; the results are put back in order, so nothing else changes
     order = sorted(range(len(tasks)), key=lambda k: (counts[tasks[k][0]] >= n_plants, counts[tasks[k][0]], k))
@@ -231,7 +240,7 @@ def run(controllers, scenario=None, n_plants=200, *, seed=0, backend="joblib", n
         chunks[k] = rows
     df = pd.DataFrame([r for c in chunks for r in c], columns=COLUMNS)
     df.attrs.update(n_plants=n_plants, plant_counts=counts, seed=seed, scenario=scenario.to_dict(),
-                    designs=info, backend=backend, batch_size=batch_size, signal=signal,
+                    designs=info, backend=backend, batch_size=batch_size, signal=signal, noise_repeats=noise_repeats,
                     wall_time_s=time.perf_counter() - t_start)
     return df
 
@@ -260,7 +269,8 @@ def summary(df):
         (mean of ``meets_spec``), ``response_time_s_median``, ``_p90``, ``_max`` (s), ``sse_psi_median``,
         ``_p90``, ``_max`` (psi), ``coupling_peak_psi_max`` and ``max_wall_dp_psi`` (largest over the
         plants, psi), ``n_unsettled``
-        (plants with an infinite response time) and ``note`` (empty, or why fewer plants were run
+        (runs with an infinite response time), ``n_runs_alarmed`` (runs on which a safety supervisor
+        detected anything: false alarms; with ``n_alarm_samples``) and ``note`` (empty, or why fewer plants were run
         than requested: ``df.attrs["n_plants"]``, else the largest count in ``df``).
         Median and p90 are nearest-rank quantiles (observed values, no interpolation).
     """
@@ -273,14 +283,16 @@ def summary(df):
     if len(df) == 0:
         raise ValueError("the table is empty")
     groups = list(dict.fromkeys(df["controller"]))
-    sizes = df.groupby("controller", sort=False).size()
+    count = (lambda g: g["plant"].nunique()) if "plant" in df else len  # noqa: E731 (repeats share plants)
+    sizes = df.groupby("controller", sort=False).apply(count, include_groups=False) if "plant" in df else \
+        df.groupby("controller", sort=False).size()
     requested = int(df.attrs.get("n_plants", sizes.max()))
     rows = []
     for name in groups:
         g = df[df["controller"] == name]
         rt = g["response_time_s"].to_numpy(dtype=float)
         e = g["sse_psi"].to_numpy(dtype=float)
-        n = len(g)
+        n = int(count(g))
         note = ""
         if n < requested:
             note = (f"run on the first {n} of {requested} plants (capped by its cost class: its step loops over "
@@ -297,6 +309,8 @@ def summary(df):
         if "max_wall_dp_psi" in g:
             row["max_wall_dp_psi"] = float(g["max_wall_dp_psi"].max())
         row["n_unsettled"] = int(np.sum(~np.isfinite(rt)))
+        if "n_alarm_samples" in g:
+            row["n_runs_alarmed"] = int(np.sum(g["n_alarm_samples"].to_numpy() > 0))
         row["note"] = note
         rows.append(row)
     return pd.DataFrame(rows)

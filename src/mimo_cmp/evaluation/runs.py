@@ -30,7 +30,8 @@ from mimo_cmp import scenarios as suite_mod
 from mimo_cmp.sim.simulator import simulate
 from mimo_cmp.units import kpa_to_psi
 
-__all__ = ["COLUMNS", "METRIC_COLUMNS", "SPEC_RESPONSE_TIME_S", "SPEC_SSE_PSI", "comparison_row", "spec_rows",
+__all__ = ["COLUMNS", "METRIC_COLUMNS", "SAFETY_COLUMNS", "SPEC_RESPONSE_TIME_S", "SPEC_SSE_PSI", "comparison_row",
+           "spec_rows", "safety_counts",
            "stepped_zones", "simulate_grouped", "run_controller", "empty_row"]
 
 #: The paper's specification: response time below 1.5 s ...
@@ -40,10 +41,15 @@ SPEC_SSE_PSI = paper.SSE_SPEC_PSI
 #: columns of the comparison table, in order
 COLUMNS = ["controller", "scenario", "group", "primary_metric", "rank", "response_time_s", "response_time_true_s",
            "t_opt_s", "ratio_to_t_opt", "overshoot_pct", "coupling_peak_psi", "sse_psi", "iae_psi_s", "effort_v",
-           "dp_excess_peak_psi", "dp_time_above_s", "p_excess_peak_psi", "p_time_above_s", "event_peak_dev_psi",
-           "event_recovery_s", "event_iae_psi_s", "n_fallback", "n_not_ok", "n_seeds", "note"]
+           "dp_excess_peak_psi", "dp_time_above_s", "p_excess_peak_psi", "p_time_above_s", "p_peak_psi",
+           "event_peak_dev_psi", "event_recovery_s", "event_iae_psi_s", "n_fallback", "n_not_ok", "n_detect",
+           "n_intervene", "detect_delay_s", "n_seeds", "note"]
 #: the metric columns of one run (psi, s, %, V)
-METRIC_COLUMNS = COLUMNS[5:21]
+METRIC_COLUMNS = COLUMNS[5:22]
+#: the safety supervisor's columns (:mod:`mimo_cmp.safety`): samples with a detection on any zone (on a
+#: scenario without faults, false alarms), samples with an intervention, and the time from the start of the
+#: event to the first detection (s; ``inf``: missed; NaN: no event, or no supervisor)
+SAFETY_COLUMNS = ["n_detect", "n_intervene", "detect_delay_s"]
 
 
 def _nanmax(a):
@@ -53,8 +59,32 @@ def _nanmax(a):
 
 def empty_row(note, *, n_seeds=0) -> dict:
     """A row without metrics (not run, or failed), with its reason."""
-    return {**{c: math.nan for c in METRIC_COLUMNS}, "n_fallback": -1, "n_not_ok": -1, "n_seeds": n_seeds,
-            "note": note}
+    return {**{c: math.nan for c in METRIC_COLUMNS}, "n_fallback": -1, "n_not_ok": -1, "n_detect": -1,
+            "n_intervene": -1, "detect_delay_s": math.nan, "n_seeds": n_seeds, "note": note}
+
+
+def safety_counts(res, t_event=None) -> dict:
+    """The :data:`SAFETY_COLUMNS` of one run: detection and intervention samples, detection delay.
+
+    Parameters
+    ----------
+    res : SimResult
+        One run.
+    t_event : float, s, optional
+        Start of the scenario's first event (the delay is taken from it; ``None``: NaN).
+
+    Returns
+    -------
+    dict
+        ``n_detect`` and ``n_intervene`` (int: samples on which any zone carries a ``det_*`` or an ``act_*``
+        flag; 0 without a supervisor), ``detect_delay_s`` (s; ``inf`` if nothing was detected from
+        ``t_event`` on; NaN without an event or without a supervisor).
+    """
+    n_det = int(metrics.alarm_samples(res))
+    n_act = int(metrics.alarm_samples(res, prefix=metrics.INTERVENTION_PREFIX))
+    supervised = any(k.startswith(metrics.DETECTION_PREFIX) for k in res.flags)
+    delay = float(metrics.detection_delay(res, t_event)) if (supervised and t_event is not None) else math.nan
+    return {"n_detect": n_det, "n_intervene": n_act, "detect_delay_s": delay}
 
 
 def _step_metrics(entry, res, v, notes):
@@ -93,6 +123,7 @@ def _limit_metrics(res, v):
     pl = metrics.pressure_limit_violation(res)
     v["p_excess_peak_psi"] = kpa_to_psi(float(np.max(pl["peak_excess_kpa"])))
     v["p_time_above_s"] = float(np.max(pl["time_above_s"]))
+    v["p_peak_psi"] = kpa_to_psi(float(np.max(res.p)))
 
 
 def comparison_row(entry, res, nominal=None) -> tuple[dict, list]:
@@ -165,7 +196,10 @@ def spec_rows(res, scenario, seeds, *, first_index=0, signal="measured") -> list
         (max over the stepped zones, %), ``coupling_peak_psi`` (largest ``|y - r|`` of the zones
         not stepped, psi; ``nan`` if every zone is stepped), ``max_wall_dp_psi`` (largest
         ``|p_i - p_(i+1)|`` of the true pressures over the run and the three walls, psi),
-        ``meets_spec`` (response time < :data:`SPEC_RESPONSE_TIME_S` and sse < :data:`SPEC_SSE_PSI`).
+        ``meets_spec`` (response time < :data:`SPEC_RESPONSE_TIME_S` and sse < :data:`SPEC_SSE_PSI`),
+        ``n_alarm_samples`` and ``n_intervention_samples`` (samples on which any zone carries a detection /
+        an intervention flag of a safety supervisor; 0 without one: on these fault-free runs every alarm
+        is a false alarm).
     """
     rt = metrics.response_time(res, signal=signal)  # (B, 4)
     sse = kpa_to_psi(metrics.steady_state_error(res, signal=signal))
@@ -173,6 +207,8 @@ def spec_rows(res, scenario, seeds, *, first_index=0, signal="measured") -> list
     dp = kpa_to_psi(np.max(np.abs(np.diff(res.p, axis=-1)), axis=(0, 2)))  # (B,)
     stepped = stepped_zones(scenario)
     cp = kpa_to_psi(metrics.coupling_peak(res, signal=signal)) if not stepped.all() else None
+    alarms = np.atleast_1d(metrics.alarm_samples(res))
+    acts = np.atleast_1d(metrics.alarm_samples(res, prefix=metrics.INTERVENTION_PREFIX))
     rows = []
     for b in range(len(seeds)):
         t_resp = float(np.max(rt[b, stepped])) if stepped.any() else 0.0
@@ -184,6 +220,8 @@ def spec_rows(res, scenario, seeds, *, first_index=0, signal="measured") -> list
             "coupling_peak_psi": float(np.max(cp[b, ~stepped])) if cp is not None else float("nan"),
             "max_wall_dp_psi": float(dp[b]),
             "meets_spec": bool(t_resp < SPEC_RESPONSE_TIME_S and e < SPEC_SSE_PSI),
+            "n_alarm_samples": int(alarms[b] if alarms.size > 1 else alarms[0]),
+            "n_intervention_samples": int(acts[b] if acts.size > 1 else acts[0]),
         })
     return rows
 
@@ -258,11 +296,18 @@ def _entry_row(entry, i, runs, results, counts, n_seeds):
     if failed:
         return empty_row(failed[0], n_seeds=n_seeds), None
     vals, notes, fb, bad, shared, trace = [], [], 0, Counter(), False, None
+    safety = {"n_detect": 0, "n_intervene": 0, "detect_delay_s": math.nan}
     for k in range(n_seeds):
         j = where[(i, k, False)]
         twin = where.get((i, k, True))
         v, nts = comparison_row(entry, results[j], None if twin is None else results[twin])
         vals.append(v)
+        sc = safety_counts(results[j], entry.t_event)
+        safety["n_detect"] += sc["n_detect"]
+        safety["n_intervene"] += sc["n_intervene"]
+        if not math.isnan(sc["detect_delay_s"]):  # the worst over the seeds
+            safety["detect_delay_s"] = max(sc["detect_delay_s"], -math.inf if math.isnan(safety["detect_delay_s"])
+                                           else safety["detect_delay_s"])
         notes += [n for n in nts if n not in notes]
         fb += counts[j][0]
         bad += counts[j][1]
@@ -273,8 +318,8 @@ def _entry_row(entry, i, runs, results, counts, n_seeds):
         notes.append("controller status not ok: " + ", ".join(f"{k} x{v}" for k, v in sorted(bad.items())))
     if shared and (fb or bad):
         notes.append("fallback and status counts are for the whole batch (vectorised controller)")
-    row = {**worst_over_seeds(vals), "n_fallback": fb, "n_not_ok": int(sum(bad.values())), "n_seeds": n_seeds,
-           "note": "; ".join(notes)}
+    row = {**worst_over_seeds(vals), "n_fallback": fb, "n_not_ok": int(sum(bad.values())), **safety,
+           "n_seeds": n_seeds, "note": "; ".join(notes)}
     return row, trace
 
 
