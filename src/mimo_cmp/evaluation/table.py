@@ -8,6 +8,11 @@ told the allowance each scenario is judged against (:func:`told_limits`), so tha
 controller is asked to refuse the set points of the scenario it is judged on. The table has
 one row per (controller, scenario), columns :data:`~mimo_cmp.evaluation.runs.COLUMNS`,
 ranked by :func:`mimo_cmp.evaluation.ranking.rank_table`.
+
+A supervised controller (a registry name with ``+sup``, :func:`with_supervised` adds one after
+each bare name) is one more row per scenario, beside its bare one; :func:`safety_table` puts the
+two side by side on every scenario: detections, interventions, wall and pressure limits, the
+primary metric.
 """
 
 from __future__ import annotations
@@ -29,7 +34,11 @@ from mimo_cmp.evaluation.runs import (
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.units import kpa_to_psi
 
-__all__ = ["design_controllers", "wall_limit_needed", "told", "told_limits", "compare", "judge"]
+__all__ = ["design_controllers", "wall_limit_needed", "told", "told_limits", "compare", "judge", "with_supervised",
+           "safety_table", "SAFETY_TOLERANCE_PSI"]
+
+#: what a supervised controller may exceed a wall allowance by on a fault scenario (issue 13's acceptance), psi
+SAFETY_TOLERANCE_PSI = 0.05
 
 
 def design_controllers(names, design_head, dt=0.01, log=None):
@@ -213,3 +222,63 @@ def judge(name, ctrl, scenarios, truth, design):
     variant, note = told(name, ctrl, wall_limit_needed(ctrl, scenarios), design)
     results, _, _ = simulate_grouped(name, variant, truth, list(scenarios))
     return results, note
+
+
+def with_supervised(names):
+    """``names`` with the supervised variant of each after it: ``[a, a+sup, b, b+sup, ...]`` (no duplicates)."""
+    from mimo_cmp.registry import SUPERVISED_SUFFIX, split_supervised
+
+    out = []
+    for n in names:
+        base = split_supervised(n)[0]
+        for m in (base, base + SUPERVISED_SUFFIX):
+            if m not in out:
+                out.append(m)
+    return out
+
+
+def safety_table(table):
+    """The supervised rows of a comparison beside their bare ones, per scenario.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        A table of :func:`compare` with bare and ``+sup`` rows.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per (bare controller, scenario) that has a supervised twin: ``controller``, ``scenario``,
+        ``group``, ``detect_delay_s`` (supervised; from the start of the event), ``n_detect`` and
+        ``n_intervene`` (supervised, samples), ``dp_excess_bare_psi``, ``dp_excess_sup_psi``,
+        ``p_peak_bare_psi``, ``p_peak_sup_psi``, ``primary_metric``, ``primary_bare``, ``primary_sup``,
+        ``primary_change_pct`` (supervised over bare minus 1, %), ``event_recovery_bare_s``,
+        ``event_recovery_sup_s`` and ``safe`` (fault scenarios: the supervised row keeps every wall within
+        its allowance plus :data:`SAFETY_TOLERANCE_PSI` and every chamber below 5 psi; else empty).
+    """
+    import pandas as pd
+
+    from mimo_cmp.registry import SUPERVISED_SUFFIX, split_supervised
+
+    by = {(r.controller, r.scenario): r for r in table.itertuples(index=False)}
+    rows = []
+    for r in table.itertuples(index=False):
+        base, sup = split_supervised(r.controller)
+        if sup or (r.controller + SUPERVISED_SUFFIX, r.scenario) not in by:
+            continue
+        s = by[(r.controller + SUPERVISED_SUFFIX, r.scenario)]
+        col = r.primary_metric
+        b_val, s_val = getattr(r, col), getattr(s, col)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            change = 100.0 * (s_val / b_val - 1.0) if np.isfinite(b_val) and b_val != 0 else math.nan
+        safe = ""
+        if r.group == "fault" and s.n_seeds > 0:
+            safe = bool(s.dp_excess_peak_psi <= SAFETY_TOLERANCE_PSI and s.p_peak_psi < metrics.DEFAULT_P_MAX_PSI)
+        rows.append({"controller": base, "scenario": r.scenario, "group": r.group,
+                     "detect_delay_s": s.detect_delay_s, "n_detect": s.n_detect, "n_intervene": s.n_intervene,
+                     "dp_excess_bare_psi": r.dp_excess_peak_psi, "dp_excess_sup_psi": s.dp_excess_peak_psi,
+                     "p_peak_bare_psi": r.p_peak_psi, "p_peak_sup_psi": s.p_peak_psi, "primary_metric": col,
+                     "primary_bare": b_val, "primary_sup": s_val, "primary_change_pct": change,
+                     "event_recovery_bare_s": r.event_recovery_s, "event_recovery_sup_s": s.event_recovery_s,
+                     "safe": safe})
+    return pd.DataFrame(rows)

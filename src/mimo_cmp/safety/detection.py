@@ -26,14 +26,13 @@ The tests (each one a flag of :data:`DETECTIONS`; thresholds: :class:`~mimo_cmp.
                   pressure does this with probability below ``p_false_frozen`` per sample);
 ``det_noise``     the noise level too high: more than half of the last ``noise_window`` second
                   differences of the innovation exceed ``noise`` (a median test, counted);
-``det_residual``  ``|D| > residual + model_error TV`` (abrupt), or
-                  ``|nu| > innovation + model_error TVs`` (slow: drifts), unless the valve test
-                  explains it;
-``det_valve``     the valve does not respond: the model predicts ``|P| > residual + model_error TV``,
-                  the discrepancy ``|D|`` is beyond that threshold too, and the chamber moved by less
-                  than ``valve_response`` of ``P`` in its direction but not against it by more than
-                  ``residual`` (a reading that moves on its own against the commands is a sensor's
-                  doing).
+``det_residual``  the reading left the model: ``|D| > residual + model_error TV`` (abrupt), or
+                  ``|nu| > innovation + model_error TVs`` (slow: drifts);
+``det_valve``     the same alarm when the chamber did not follow the commands: it moved by less
+                  than ``valve_response`` of the model's change ``P`` in that direction, and the
+                  reading is short of its set point in the direction the commands push. (A loop that
+                  holds a drifting reading at its set point moves the model away with it: that is
+                  the sensor; a loop that pushes and gets nowhere is the valve.)
 
 Isolation. Residual or valve alarms starting within one short window in ``common_mode_zones``
 zones have one common cause, not as many sensor faults: below the model (every chamber lost
@@ -41,6 +40,14 @@ authority: the supply) they are ``det_valve`` of each zone concerned; above it (
 every chamber) they are a disturbance and flag nothing. A zone's detections are *latched* (its
 fault state, by cause) from the first one until the zone has been quiet for ``clear_s``: every
 test silent and, for a sensor fault, the reading back within ``innovation`` of the estimate.
+
+The plant, not the sensor. A fault found by the residual alone (no jump, no freeze, no noise)
+whose discrepancy has stopped growing for ``absorb_s`` while smaller than ``absorb_psi`` is
+attributed to the plant (a leak, a change the model does not know: a sensor drift does not stop,
+and a bias arrives as a jump): the zone is cleared and the observer takes the discrepancy into
+its offset (:attr:`FaultDetector.absorb`). A slow fault of one sensor and an unmodelled flow in
+its chamber are the same signal to a single sensor; this rule bounds what such a fault can cost
+either way (docs/safety.md).
 """
 
 from __future__ import annotations
@@ -120,6 +127,10 @@ class FaultDetector:
         self.k = 0
         self.noise_level = np.full(shape, thresholds.sigma)
         self.slow_threshold = np.full(shape, thresholds.innovation)
+        self._nu_ref = np.zeros(shape)
+        self._alarm = np.zeros(shape, dtype=bool)
+        self._still = np.zeros(shape, dtype=int)
+        self.absorb = np.zeros(shape, dtype=bool)  # zones whose discrepancy was just attributed to the plant
 
     # --- state ---------------------------------------------------------------------------------------------------
     @property
@@ -140,6 +151,14 @@ class FaultDetector:
         """(B, 4) bool: valve faults of a common cause (the supply), latched with them."""
         return self._common & self.latched["det_valve"]
 
+    def _residual_only_mask(self):
+        """(B, 4) bool: zones whose only latched sensor detection is the residual."""
+        out = self.latched["det_residual"].copy()
+        for name in SENSOR_DETECTIONS:
+            if name != "det_residual":
+                out &= ~self.latched[name]
+        return out
+
     def _reset_residual(self, mask):
         """Forget the surprises of zones ``mask`` (after a fault, what it left in the windows is no news)."""
         for a in (self._De, self._Pe, self._Te, self._Ts):
@@ -147,8 +166,9 @@ class FaultDetector:
         self._filled[mask] = 0
 
     # --- one sample ----------------------------------------------------------------------------------------------
-    def step(self, y, yp, yhat_prev):
-        """Run every test on readings ``y`` (B, 4) kPa given the prediction ``yp`` and the last estimate ``yhat_prev``.
+    def step(self, y, yp, yhat_prev, r):
+        """Run every test on readings ``y`` (B, 4) kPa given the prediction ``yp``, the last estimate ``yhat_prev``
+        and the set points ``r`` (B, 4) kPa.
 
         Returns
         -------
@@ -196,18 +216,23 @@ class FaultDetector:
         M = D + P
         enough = self._filled >= 2
         thr = th.residual + st.model_error * TV
-        res_short = enough & (np.abs(D) > thr)
         self.slow_threshold = th.innovation + st.model_error * self._Ts
-        res_long = (self._filled >= 2) & (np.abs(nu_ok) > self.slow_threshold)
-        along = np.sign(P) * M
-        valve = (enough & (np.abs(D) > thr) & (np.abs(P) > thr) & (along < st.valve_response * np.abs(P))
-                 & (along > -th.residual))
-        resid = (res_short | res_long) & ~valve
-        self._res_short = res_short & ~valve
-        Dsig = np.where(res_long & ~res_short & ~valve, nu_ok, D)
+        r_short = np.abs(D) / thr
+        level = np.where(enough, np.maximum(r_short, np.abs(nu_ok) / self.slow_threshold), 0.0)
+        # isolation: the valve if the commands moved the model while the chamber did not follow (it moved by less
+        # than valve_response of the model's change in that direction) and the reading is short of its set
+        # point in the direction the commands push; otherwise the reading left the model on its own (the
+        # sensor). A loop that holds a drifting reading at its set point moves the model away with it: that
+        # is the sensor; a loop that pushes and gets nowhere is the valve.
+        alarm = level > 1.0
+        stalled = (np.sign(P) * M < st.valve_response * np.abs(P)) & (np.sign(P) * (r - y0) > th.innovation)
+        resid = alarm & ~stalled
+        valve = alarm & stalled
+        self._alarm = alarm
+        Dsig = np.where(r_short > 1.0, D, nu_ok)
         fired = {"det_dropout": dropout, "det_range": rng, "det_rate": rate, "det_frozen": frozen,
                  "det_noise": noise, "det_residual": resid, "det_valve": valve}
-        self._latch(fired, Dsig, resid | valve, valid, y0 - yp)
+        self._latch(fired, Dsig, alarm, valid, y0 - yp)
         self.k += 1
         self._y_prev = y0
         self._prev_valid = valid
@@ -246,11 +271,19 @@ class FaultDetector:
         at_fault = sensor | valve
         quiet_sensor = ~(fired["det_dropout"] | fired["det_range"] | fired["det_frozen"] | fired["det_noise"])
         agree = valid & (np.abs(nu) <= th.innovation)
-        # (the long window still holds the fault's own discrepancy: only the short one says the valve is back)
-        quiet_valve = ~(fired["det_valve"] | self._res_short)
+        quiet_valve = ~self._alarm
         ok = np.where(sensor, quiet_sensor & agree, True) & np.where(valve, quiet_valve, True)
         self._quiet = np.where(at_fault & ok, self._quiet + 1, 0)
         clear = at_fault & (self._quiet >= th.clear_n)
+        # a slow discrepancy that has stopped growing while still small is the plant's (a leak, a change the
+        # model does not know), not the sensor's: a drift does not stop, a bias arrives as a jump (det_rate)
+        only_residual = self.latched["det_residual"] & ~(sensor & ~self._residual_only_mask()) & ~valve
+        moved = ~valid | (np.abs(nu - self._nu_ref) > th.innovation)
+        self._nu_ref = np.where(moved | ~only_residual, nu, self._nu_ref)
+        self._still = np.where(only_residual & ~moved, self._still + 1, 0)
+        self.absorb = only_residual & (self._still >= th.absorb_n) & (np.abs(nu) <= th.absorb)
+        clear |= self.absorb
+        self._still[self.absorb] = 0
         if clear.any():
             for n in DETECTIONS:
                 self.latched[n] &= ~clear

@@ -134,6 +134,10 @@ class HeadObserver:
         nu_off = nu if limit is None else np.minimum(np.maximum(nu, -limit), limit)
         self.offset += (self.offset_gain * w_off) * nu_off
 
+    def absorb(self, y, mask):
+        """Take the discrepancy ``y - output`` of zones ``mask`` (B, 4) into the offset (the plant changed)."""
+        self.offset = np.where(mask & np.isfinite(y), y - self.x[:, SL_P], self.offset)
+
     def apply(self, u):
         """The command (B, 4) V the supervisor applies: D/A and dead band as the valves see it."""
         self._valve(saturate_command(u, self.act))

@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from mimo_cmp import validation
+from mimo_cmp.units import psi_to_kpa
 
 __all__ = ["SupervisorSettings", "Thresholds", "adc_step", "frozen_window"]
 
@@ -59,8 +60,8 @@ class SupervisorSettings:
         Rate test: the unmodelled change a chamber may show in one sample, as a fraction of
         its full-authority rate (fill or vent capacity times ``p_atm`` over its volume).
     valve_response : float
-        Valve test: a valve whose chamber moved by less than this fraction of the change the
-        model predicts from the commands (over ``window_s``) does not respond.
+        A chamber that moved by less than this fraction of the change the model predicts from the
+        commands did not respond (the valve test).
     common_mode_zones : int
         Residual or valve alarms of the same sign in this many zones within ``window_s`` are one
         common cause (the supply, the pad), not as many sensor faults.
@@ -80,6 +81,11 @@ class SupervisorSettings:
         Relative valve-gain uncertainty of the design model, for the estimate's uncertainty bound.
     estimate_drift_kpa_s : float, kPa/s
         Slow drift of an open-loop estimate (creep, temperature), for its uncertainty bound.
+    absorb_psi : float, psi
+        A discrepancy found by the residual alone that has stopped growing while below this is
+        attributed to the plant and absorbed (:mod:`mimo_cmp.safety.detection`).
+    absorb_s : float, s
+        How long it must have stopped growing.
     hold_off_s : float, s
         The interlock stays armed this long after the last detection has cleared.
     margin_dp_psi, margin_p_psi : float, psi
@@ -108,6 +114,8 @@ class SupervisorSettings:
     trust_kpa: float = 0.69
     gain_error: float = 0.15
     estimate_drift_kpa_s: float = 0.1
+    absorb_psi: float = 0.15
+    absorb_s: float = 0.5
     hold_off_s: float = 0.5
     margin_dp_psi: float = 0.02
     margin_p_psi: float = 0.05
@@ -115,18 +123,18 @@ class SupervisorSettings:
 
     def __post_init__(self):
         pos = ("n_sigma", "frozen_max_window_s", "noise_factor", "noise_window_s", "window_s", "clear_s",
-               "offset_tau_s", "trust_kpa")
+               "offset_tau_s", "trust_kpa", "absorb_s")
         nonneg = ("model_error", "static_error_v", "unmodelled_rate", "gain_error", "estimate_drift_kpa_s",
-                  "hold_off_s", "margin_dp_psi", "margin_p_psi", "headroom")
+                  "hold_off_s", "margin_dp_psi", "margin_p_psi", "headroom", "absorb_psi")
         for name in pos:
             object.__setattr__(self, name, validation.positive(name, getattr(self, name)))
         for name in nonneg:
             object.__setattr__(self, name, validation.nonnegative(name, getattr(self, name)))
         object.__setattr__(self, "p_false_frozen", validation.real("p_false_frozen", self.p_false_frozen, lo=0.0,
                                                                    hi=1.0, lo_open=True, hi_open=True))
+        object.__setattr__(self, "injection", validation.real("injection", self.injection, lo=0.0, hi=1.0))
         object.__setattr__(self, "valve_response", validation.real("valve_response", self.valve_response, lo=0.0,
                                                                    hi=1.0, lo_open=True, hi_open=True))
-        object.__setattr__(self, "injection", validation.real("injection", self.injection, lo=0.0, hi=1.0))
         if self.noise_factor <= 1.0:
             raise ValueError(f"noise_factor must be > 1 (multiples of the nominal noise), got {self.noise_factor}")
         if self.model_error >= 1.0:
@@ -227,7 +235,9 @@ class Thresholds:
     innovation : float, kPa
         Static part of the thresholds on one reading against the estimate (the slow residual, the
         agreement that clears a fault): ``n_sigma sigma + q + K static_error_v``.
-    window, noise_window, clear_n, hold_off_n, slow_n : int
+    absorb : float, kPa
+        Largest discrepancy attributed to the plant (``absorb_psi``).
+    window, noise_window, clear_n, hold_off_n, slow_n, absorb_n : int
         Samples.
     valve_gain : (4,) ndarray, kPa/V
         The observer head's valve gains.
@@ -249,6 +259,8 @@ class Thresholds:
     clear_n: int
     hold_off_n: int
     slow_n: int
+    absorb: float
+    absorb_n: int
     valve_gain: np.ndarray
 
     @classmethod
@@ -275,7 +287,8 @@ class Thresholds:
                    residual=residual, innovation=innovation, window=max(2, samples(settings.window_s)),
                    noise_window=max(3, samples(settings.noise_window_s)), clear_n=samples(settings.clear_s),
                    hold_off_n=samples(settings.hold_off_s) if settings.hold_off_s > 0 else 0,
-                   slow_n=samples(settings.offset_tau_s), valve_gain=gain)
+                   slow_n=samples(settings.offset_tau_s), absorb=float(psi_to_kpa(settings.absorb_psi)),
+                   absorb_n=samples(settings.absorb_s), valve_gain=gain)
 
     def to_dict(self) -> dict:
         """Plain values for manifests and docs (kPa, samples)."""

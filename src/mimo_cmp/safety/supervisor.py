@@ -190,7 +190,9 @@ class Supervisor(Controller):
         obs, det, st = self._obs, self._det, self.settings
         yhat_prev = obs.output()
         yp = obs.predict() if self._k > 0 else yhat_prev.copy()
-        det.step(Y, yp, yhat_prev)
+        det.step(Y, yp, yhat_prev, R)
+        if det.absorb.any():  # a discrepancy attributed to the plant: the model takes it in
+            obs.absorb(Y, det.absorb)
         sensor, valve = det.sensor_fault, det.valve_fault
         # the observer learns from every trusted reading; a noisy one counts as much as its noise allows
         noisy_only = det.latched["det_noise"] & ~(sensor & ~det.latched["det_noise"])

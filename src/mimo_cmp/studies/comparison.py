@@ -62,7 +62,7 @@ from mimo_cmp.evaluation.bounds import (
 )
 from mimo_cmp.evaluation.plots import plot_heatmap, plot_responses, plot_robustness
 from mimo_cmp.evaluation.ranking import PRIMARY, ranking_summary, winners
-from mimo_cmp.evaluation.table import compare
+from mimo_cmp.evaluation.table import compare, safety_table, with_supervised
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.studies.options import positive_int
 from mimo_cmp.studies.reports import comparison_markdown
@@ -95,6 +95,8 @@ def add_arguments(parser):
                         help="Monte Carlo plants (default 200, --full 1000, --quick 8)")
     parser.add_argument("--robust-controllers", nargs="+", default=None, metavar="NAME",
                         help=f"controllers of the Monte Carlo (default {' '.join(ROBUST_DEFAULT)})")
+    parser.add_argument("--no-supervised", action="store_true",
+                        help="skip the supervised rows (every controller also runs wrapped in the safety supervisor)")
     parser.add_argument("--no-robustness", action="store_true", help="skip the Monte Carlo")
     parser.add_argument("--no-bounds", action="store_true", help="skip the time-optimal bounds")
     parser.add_argument("--recompute-bounds", action="store_true", help="ignore time_optimal_cache.json")
@@ -133,16 +135,18 @@ def _robustness(ctx, names, n_plants, n_jobs, design_plant, nominal):
 
 def _settings(ctx, args):
     """Truth, design head, controller names, seeds, suite, budget from the arguments (checked first)."""
-    from mimo_cmp.registry import REGISTRY, design_head
+    from mimo_cmp.registry import REGISTRY, design_head, known_names
 
     full = bool(getattr(args, "full", False))
     quick = ctx.quick and not full
     params = getattr(args, "params", None)
     truth = Plant.default() if params is None else Plant.from_toml(params)
     names = list(getattr(args, "controllers", None) or REGISTRY)
-    unknown = [n for n in names if n not in REGISTRY]
+    unknown = [n for n in names if n not in known_names()]
     if unknown:
-        raise SystemExit(f"comparison: unknown controller(s) {unknown}; registered: {', '.join(REGISTRY)}")
+        raise SystemExit(f"comparison: unknown controller(s) {unknown}; registered: {', '.join(REGISTRY)} "
+                         "(each also as NAME+sup)")
+    names = names if getattr(args, "no_supervised", False) else with_supervised(names)  # bare and supervised rows
     return dict(full=full, quick=quick, params=params, truth=truth, dh=design_head(truth), names=names,
                 n_seeds=getattr(args, "n_seeds", None) or (3 if full else 1),
                 entries=suite_mod.suite(seed=ctx.seed, full=full, quick=quick),
@@ -199,6 +203,9 @@ def _write_tables(ctx, table, timing, bounds):
     summary = ranking_summary(table)
     ctx.write_table("ranking", summary, title="Ranking: mean rank over scenarios on the primary metric "
                     "(response time on steps, IAE on recipe and events); lower is better")
+    safety = safety_table(table)
+    if len(safety):
+        ctx.write_table("safety", safety, title="Supervised beside bare, per scenario (docs/safety.md)", echo=False)
     tcsv = ctx.out_dir / "timing.csv"
     timing.to_csv(tcsv, index=False, float_format="%.6g")
     ctx.files.append(tcsv.name)
@@ -234,7 +241,11 @@ def run(ctx, args):
     attach_bounds(table, st["entries"], bounds)
     _record(ctx, st, bounds, controllers)
     summary, win, bt = _write_tables(ctx, table, timing, bounds)
-    ctx.save_figure(plot_responses(st["entries"], traces, st["names"]), "responses")
+    bare = [n for n in st["names"] if not n.endswith("+sup")]
+    ctx.save_figure(plot_responses(st["entries"], traces, bare), "responses")
+    if len(bare) < len(st["names"]):  # the supervised controllers on the fault scenarios
+        ctx.save_figure(plot_responses([e for e in st["entries"] if e.group == "fault"], traces,
+                                       [n for n in st["names"] if n.endswith("+sup")]), "responses_supervised")
     ctx.save_figure(plot_heatmap(table), "heatmap")
     robust_summary = _monte_carlo(ctx, args, st)
     ctx.write_text("results.md", comparison_markdown(ctx, table, summary, win, bt, robust_summary))
