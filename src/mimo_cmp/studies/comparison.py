@@ -62,10 +62,12 @@ from mimo_cmp.evaluation.bounds import (
 )
 from mimo_cmp.evaluation.plots import plot_heatmap, plot_responses, plot_robustness
 from mimo_cmp.evaluation.ranking import PRIMARY, ranking_summary, winners
+from mimo_cmp.evaluation.realtime import BUDGET_FRACTION, best_realtime, latency_rows, realtime_table
 from mimo_cmp.evaluation.table import compare, safety_table, with_supervised
 from mimo_cmp.plants.params import Plant
-from mimo_cmp.studies.options import positive_int
+from mimo_cmp.studies.options import n_jobs, plant_file, positive_int, registered_controllers
 from mimo_cmp.studies.reports import comparison_markdown
+from mimo_cmp.validation import InputValueError
 
 DESCRIPTION = ("Controller comparison: every registered controller on the scenario suite (steps, profiles, recipe, "
                "disturbances, faults), time-optimal bound, ranking, Monte Carlo robustness")
@@ -83,7 +85,7 @@ def add_arguments(parser):
     parser.add_argument("--full", action="store_true",
                         help="every Table 1 set pressure, every controller on every scenario, 3 noise seeds, "
                              "1000 Monte Carlo plants")
-    parser.add_argument("--params", default=None, metavar="TOML",
+    parser.add_argument("--params", type=plant_file, default=None, metavar="TOML",
                         help="the true head (parameter TOML file, Plant.from_toml); default the calibrated "
                              "default head. Controllers are designed on its design_head, the Monte Carlo is "
                              "centred on it")
@@ -100,7 +102,25 @@ def add_arguments(parser):
     parser.add_argument("--no-robustness", action="store_true", help="skip the Monte Carlo")
     parser.add_argument("--no-bounds", action="store_true", help="skip the time-optimal bounds")
     parser.add_argument("--recompute-bounds", action="store_true", help="ignore time_optimal_cache.json")
-    parser.add_argument("--n-jobs", type=int, default=-1, help="joblib workers (bounds, Monte Carlo); default all")
+    parser.add_argument("--n-jobs", type=n_jobs, default=-1, help="joblib workers (bounds, Monte Carlo); default all")
+    parser.add_argument("--no-realtime", action="store_true",
+                        help="skip the compute-time verdict (step times on one run) and the latency table")
+    parser.add_argument("--latency-controllers", type=positive_int, default=3, metavar="K",
+                        help="the K best real-time controllers get the one-sample-latency table (default 3)")
+
+
+def check_arguments(args):
+    """Before the run (the command line calls it): every controller name is registered.
+
+    ``--controllers`` and ``--robust-controllers`` must name registered controllers (a
+    misspelled name would otherwise drop it, or the whole Monte Carlo, silently);
+    ``--robust-controllers`` with ``--no-robustness`` contradicts itself. ``--params`` is
+    checked by its argparse type (the file must load).
+    """
+    registered_controllers("--controllers", getattr(args, "controllers", None))
+    registered_controllers("--robust-controllers", getattr(args, "robust_controllers", None))
+    if getattr(args, "no_robustness", False) and getattr(args, "robust_controllers", None):
+        raise InputValueError("--robust-controllers and --no-robustness contradict each other: give one of them")
 
 
 def _robustness(ctx, names, n_plants, n_jobs, design_plant, nominal):
@@ -141,11 +161,8 @@ def _settings(ctx, args):
     quick = ctx.quick and not full
     params = getattr(args, "params", None)
     truth = Plant.default() if params is None else Plant.from_toml(params)
+    check_arguments(args)
     names = list(getattr(args, "controllers", None) or REGISTRY)
-    unknown = [n for n in names if n not in known_names()]
-    if unknown:
-        raise SystemExit(f"comparison: unknown controller(s) {unknown}; registered: {', '.join(REGISTRY)} "
-                         "(each also as NAME+sup)")
     names = names if getattr(args, "no_supervised", False) else with_supervised(names)  # bare and supervised rows
     return dict(full=full, quick=quick, params=params, truth=truth, dh=design_head(truth), names=names,
                 n_seeds=getattr(args, "n_seeds", None) or (3 if full else 1),
@@ -218,12 +235,37 @@ def _monte_carlo(ctx, args, st):
     if getattr(args, "no_robustness", False):
         return None
     n_plants = getattr(args, "n_plants", None) or (1000 if st["full"] else 8 if st["quick"] else 200)
-    robust = [n for n in (getattr(args, "robust_controllers", None) or ROBUST_DEFAULT) if n in REGISTRY]
+    given = registered_controllers("--robust-controllers", getattr(args, "robust_controllers", None))
+    robust = given or [n for n in ROBUST_DEFAULT if n in REGISTRY]
     if st["quick"] and not getattr(args, "robust_controllers", None):
         robust = [n for n in robust if n in st["names"]][:2]
     if not robust:
         return None
     return _robustness(ctx, robust, n_plants, st["n_jobs"], st["dh"], nominal=st["truth"])
+
+
+def _realtime(ctx, args, st, controllers, table, summary):
+    """The compute-time verdict (``realtime.csv``) and the one-sample-latency table (``latency.csv``)."""
+    if getattr(args, "no_realtime", False):
+        return None, None, None
+    entries = st["entries"]
+    timing_entry = next((e for e in entries if e.group == "recipe"), entries[0])
+    ctx.log(f"  step times on one run of {timing_entry.name} (compute-time verdict) ...")
+    rt = realtime_table(controllers, st["truth"], st["dh"], timing_entry.scenario, log=ctx.log)
+    ctx.write_table("realtime", rt, title=f"Per-step compute time on one run of {timing_entry.name}, us (machine "
+                    f"dependent); real-time: p99 under {BUDGET_FRACTION:g} x dt", echo=ctx.verbose)
+    best = best_realtime(summary, rt)
+    ctx.record(realtime={"scenario": timing_entry.name, "budget_fraction_of_dt": BUDGET_FRACTION,
+                         "best": best, "not_reproducible": "wall-clock times of this machine"})
+    lat = None
+    ranked_rt = [c for c in summary["controller"] if c in set(rt.loc[rt["real_time"], "controller"])]
+    chosen = ranked_rt[:getattr(args, "latency_controllers", 3)]
+    if chosen:
+        ctx.log(f"  one sample of latency: {', '.join(chosen)} ...")
+        lat = latency_rows(chosen, controllers, entries, st["truth"], st["dh"], table, delay=1)
+        ctx.write_table("latency", lat, title="One sample (10 ms) of computation delay: primary metric with and "
+                        "without it, the best real-time controllers", echo=False)
+    return rt, best, lat
 
 
 def run(ctx, args):
@@ -247,5 +289,7 @@ def run(ctx, args):
         ctx.save_figure(plot_responses([e for e in st["entries"] if e.group == "fault"], traces,
                                        [n for n in st["names"] if n.endswith("+sup")]), "responses_supervised")
     ctx.save_figure(plot_heatmap(table), "heatmap")
+    rt, best, lat = _realtime(ctx, args, st, controllers, table, summary)
     robust_summary = _monte_carlo(ctx, args, st)
-    ctx.write_text("results.md", comparison_markdown(ctx, table, summary, win, bt, robust_summary))
+    ctx.write_text("results.md", comparison_markdown(ctx, table, summary, win, bt, robust_summary,
+                                                     realtime=rt, best=best, latency=lat))
