@@ -79,7 +79,8 @@ def test_profiles_and_recipe_respect_their_design():
 def test_event_scenarios_and_their_twins():
     events = S.disturbance_scenarios() + S.fault_scenarios()
     kinds = {type(ev).__name__ for e in events for ev in e.scenario.events}
-    assert kinds == {"SupplyDrop", "Leak", "PadLoad", "SensorFreeze", "SensorDropout", "ValveStick"}
+    assert kinds == {"SupplyDrop", "Leak", "PadLoad", "SensorFreeze", "SensorDropout", "ValveStick",
+                     "SensorBias", "SensorDrift", "NoiseBurst", "SupplyLoss"}
     for e in events:
         twin = S.nominal_twin(e)
         assert twin.events == ()
@@ -87,6 +88,24 @@ def test_event_scenarios_and_their_twins():
         assert e.t_event == S.EVENT_TIME_S
         d = e.to_dict()
         assert d["scenario"]["events"]  # the events are in the manifest description
+
+
+def test_new_faults_are_appended_and_the_older_scenarios_keep_their_seeds():
+    suite = S.suite(seed=7)
+    names = [e.name for e in suite]
+    faults = [e for e in suite if e.group == "fault"]
+    # the new faults come last, in the order of NEW_FAULTS, at a uniform 1.5 psi hold
+    assert names[-len(S.NEW_FAULTS):] == list(S.NEW_FAULTS)
+    assert len(faults) == 3 + len(S.NEW_FAULTS)
+    for i, e in enumerate(suite):
+        assert e.scenario.seed == 7 + i  # seed + index: the older entries are unchanged
+    for e in faults[3:]:
+        assert np.allclose(kpa_to_psi(e.scenario.setpoints), 1.5)
+        assert e.t_event == S.EVENT_TIME_S
+    bias = next(e for e in faults if e.name == "fault_sensor_bias_c2").scenario.events[0]
+    assert kpa_to_psi(bias.bias) == pytest.approx(-0.6) and bias.chamber == 2
+    drift = next(e for e in faults if e.name == "fault_sensor_drift_c3").scenario.events[0]
+    assert kpa_to_psi(drift.rate) == pytest.approx(-0.5) and drift.chamber == 3
 
 
 @pytest.mark.parametrize("bad", [

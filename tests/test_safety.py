@@ -1,0 +1,149 @@
+"""The safety supervisor (issue 13, part 1): contract, thresholds, no false alarms, detection, interlock.
+
+Every assertion is against the acceptance of issue 13 or an analytic answer: the supervised
+controller keeps the true walls within the allowance + 0.05 psi and every chamber below
+p_max on the fault scenarios; a freeze and a dropout are detected within 50 ms, the others
+within 200 ms; nominal runs never alarm and are bit-identical to the bare controller's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mimo_cmp import metrics
+from mimo_cmp import scenarios as S
+from mimo_cmp.controllers.checks import check_controller
+from mimo_cmp.evaluation.runs import safety_counts
+from mimo_cmp.evaluation.table import SAFETY_TOLERANCE_PSI
+from mimo_cmp.plants.params import Plant
+from mimo_cmp.registry import design_head, known_names, make, split_supervised
+from mimo_cmp.safety import FLAGS, Supervisor, SupervisorSettings, Thresholds, wall_allowances
+from mimo_cmp.sim.simulator import simulate
+from mimo_cmp.units import kpa_to_psi, psi_to_kpa
+
+TRUTH = Plant.default()
+HEAD = design_head(TRUTH)
+FAULTS = {e.name: e for e in S.fault_scenarios()}
+#: issue 13: detection within 50 ms of a freeze or a dropout, 200 ms for the others
+DELAY_LIMIT_S = {name: (0.05 if ("freeze" in name or "dropout" in name) else 0.2) for name in FAULTS}
+
+
+@pytest.fixture(scope="module")
+def pi_sup():
+    return make("pi_paper_t2+sup", HEAD)
+
+
+@pytest.fixture(scope="module")
+def fault_runs(pi_sup):
+    """The supervised paper PI (Table 2 gains) on every fault scenario of the suite, one batch."""
+    entries = list(FAULTS.values())
+    res = simulate(TRUTH, pi_sup, [e.scenario for e in entries])
+    return {e.name: res[b] for b, e in enumerate(entries)}
+
+
+def test_names_and_contract(pi_sup):
+    assert split_supervised("lqi+sup") == ("lqi", True) and split_supervised("lqi") == ("lqi", False)
+    assert "pi_tuned+sup" in known_names() and "pi_tuned" in known_names()
+    assert pi_sup.name == "pi_paper_t2+sup" and isinstance(pi_sup, Supervisor)
+    check_controller(make("pi_paper_t2+sup", HEAD))  # hyperparameters round-trip, batching, reset, ...
+    with pytest.raises(TypeError):
+        Supervisor(controller=pi_sup, head=HEAD)  # supervised twice
+    with pytest.raises(TypeError):
+        make("pi_paper_t2+sup", __import__("mimo_cmp.registry", fromlist=["design_model"]).design_model(HEAD))
+    with pytest.raises(KeyError):
+        make("nope+sup", HEAD)
+    with pytest.raises(ValueError, match="dp_max"):
+        Supervisor(controller=make("pi_paper_t2", HEAD), head=HEAD, dp_max=-1.0)
+
+
+def test_thresholds_follow_the_sensor_noise():
+    """The thresholds scale with the sensor's noise and A/D step: a noisier head gets wider ones."""
+    st = SupervisorSettings()
+    th = Thresholds.from_plant(HEAD, 0.01, st)
+    assert th.sigma == pytest.approx(float(HEAD.sensor.noise_std))
+    noisy = HEAD.replace(sensor=HEAD.sensor.replace(noise_std=3.0 * HEAD.sensor.noise_std))
+    th3 = Thresholds.from_plant(noisy, 0.01, st)
+    # the noise-driven parts scale with sigma: innovation = n sigma + q + static
+    assert th3.innovation - th.innovation == pytest.approx(st.n_sigma * 2.0 * th.sigma)
+    assert th3.residual > th.residual and th3.noise > th.noise
+    assert th.residual > st.n_sigma * th.sigma  # at least n_sigma standard deviations
+    with pytest.raises(ValueError, match="n_sigma"):
+        SupervisorSettings(n_sigma=0.0)
+    with pytest.raises(ValueError, match="noise_factor"):
+        SupervisorSettings(noise_factor=1.0)
+
+
+def test_wall_allowances_known_answer():
+    r = psi_to_kpa(np.array([1.5, 1.5, 2.5, 2.5]))
+    a = kpa_to_psi(wall_allowances(r, psi_to_kpa(0.5)))
+    assert a == pytest.approx([0.5, 1.0 + 0.04, 0.5])
+
+
+@pytest.mark.parametrize("name", ["uniform_1.5psi", "profile_wall_limit", "recipe", "single_c2_1psi"])
+def test_nominal_never_alarms_and_is_the_bare_controller(name):
+    """Without faults: no detection, no intervention, and the commands of the bare controller bit for bit."""
+    entry = next((e for e in S.suite(seed=3) if e.name == name), None)
+    if entry is None:
+        pytest.skip(f"{name} not in the suite")
+    sc = entry.scenario
+    sup = simulate(TRUTH, make("pi_paper_t2+sup", HEAD), sc, seeds=[3, 1003, 2003])
+    bare = simulate(TRUTH, make("pi_paper_t2", HEAD), sc, seeds=[3, 1003, 2003])
+    assert set(sup.flags) >= set(FLAGS)
+    assert np.all(metrics.alarm_samples(sup) == 0)
+    assert np.all(metrics.alarm_samples(sup, prefix=metrics.INTERVENTION_PREFIX) == 0)
+    assert np.array_equal(sup.u, bare.u) and np.array_equal(sup.p, bare.p)
+
+
+def _observable_from(entry):
+    """When a fault can first be seen: its start, or for a valve stick the first set-point move after it.
+
+    A valve stuck where it already is commands nothing different: it shows only when the loop asks it to
+    move (the valve-stick scenario's move starts 0.2 s after the stick).
+    """
+    if "valve_stick" not in entry.name:
+        return entry.t_event
+    sc = entry.scenario
+    t, r = sc.time(), sc.reference()
+    moved = np.any(np.abs(r - r[np.searchsorted(t, entry.t_event)]) > 0, axis=1) & (t >= entry.t_event)
+    return float(t[np.argmax(moved)])
+
+
+@pytest.mark.parametrize("name", list(FAULTS))
+def test_fault_detected_in_time_and_walls_kept(fault_runs, name):
+    entry, res = FAULTS[name], fault_runs[name]
+    t0 = _observable_from(entry)
+    sc = safety_counts(res, t0)
+    assert sc["detect_delay_s"] <= DELAY_LIMIT_S[name] + 1e-9, sc
+    assert metrics.alarm_samples(res, t1=entry.t_event) == 0  # nothing before the fault starts
+    v = metrics.wall_dp_violation(res)  # against the scenario's allowance, as the comparison judges it
+    assert kpa_to_psi(float(np.max(v["peak_excess_kpa"]))) <= SAFETY_TOLERANCE_PSI
+    assert kpa_to_psi(float(np.max(res.p))) < metrics.DEFAULT_P_MAX_PSI
+
+
+def test_deterministic(pi_sup):
+    sc = FAULTS["fault_sensor_drift_c3"].scenario
+    a = simulate(TRUTH, pi_sup, sc)
+    b = simulate(TRUTH, pi_sup, sc)
+    assert np.array_equal(a.u, b.u)
+    assert all(np.array_equal(a.flags[k], b.flags[k]) for k in FLAGS)
+
+
+def test_detection_metrics_known_answer():
+    """flag_samples / alarm_samples / detection_delay on a hand-made result."""
+    from mimo_cmp.sim.simulator import SimResult
+
+    n = 50
+    z = np.zeros((n, 4))
+    res = SimResult(t=np.arange(n) * 0.01, y=z, p=z, u=z, u_valve=z, r=z)
+    f = np.zeros((n, 4), dtype=bool)
+    f[20:25, 1] = True
+    f[22:30, 2] = True
+    res.flags["det_frozen"] = f
+    res.flags["act_replace"] = f.copy()
+    assert list(metrics.flag_samples(res)) == [0, 5, 8, 0]
+    assert metrics.alarm_samples(res) == 10  # samples 20..29
+    assert metrics.alarm_samples(res, prefix="act_") == 10
+    assert metrics.detection_delay(res, 0.15) == pytest.approx(0.05)
+    assert metrics.detection_delay(res, 0.15, zones=[3]) == pytest.approx(0.07)
+    assert np.isinf(metrics.detection_delay(res, 0.35))
