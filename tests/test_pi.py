@@ -248,3 +248,68 @@ def test_with_gains_batch_equals_separate_controllers():
     assert base.kp.shape == (4,)  # the original is untouched
     with pytest.raises(ValueError, match="shape"):
         base.with_gains(kp, ki[:, :3])
+
+
+# --- the latch-up (issue 13, part 3): a frozen integrator never keeps the loop outside its band -----------------
+
+def test_wound_integrator_is_kept_in_the_hold_range_outside_the_band():
+    """Outside the band the integrator is frozen, but never beyond ``r -+ (1 + Kp) eps / separation``."""
+    c = _ctrl()
+    c.reset(u0=np.full(4, 10.0))  # wound to the top: 10 V of demand (a valve stick)
+    r = np.full(4, 10.0)
+    y = np.full(4, 5.0)  # far below the set value: outside the band, no integral action
+    assert np.all(np.abs(r - y) > c.integral_band(r))
+    c.step(y, r)
+    lo, hi = c.integral_hold_range(r)
+    np.testing.assert_allclose(c._integ, hi, rtol=0, atol=TOL)  # clipped from 10 V x K to the top of the range
+    # analytic: on the design model (y = demand at steady state, unit loop gain) P plus the frozen integrator
+    # settle at y = (Kp r + I) / (1 + Kp): with I at either end of the range that is eps/separation from r,
+    # inside the band (separation > 1), so the loop comes back into the band and the integrator takes over
+    for integ in (lo, hi):
+        y_ss = (c.kp * r + integ) / (1.0 + c.kp)
+        np.testing.assert_allclose(np.abs(y_ss - r), c.integral_band(r) / c.separation, rtol=1e-12)
+        assert np.all(np.abs(y_ss - r) < c.integral_band(r))
+
+
+def test_integrator_inside_the_hold_range_is_untouched_outside_the_band():
+    c = _ctrl()
+    c.reset(u0=np.full(4, 1.0))  # 1 V x K of demand, inside the hold range of r = 10 kPa
+    r = np.full(4, 10.0)
+    c.step(np.full(4, 5.0), r)
+    before = c._integ.copy()
+    lo, hi = c.integral_hold_range(r)
+    assert np.all((before > lo) & (before < hi))
+    for _ in range(5):
+        c.step(np.full(4, 5.0), r)
+    np.testing.assert_array_equal(c._integ, before)  # frozen, as the paper says
+
+
+PI_BASED = ["pi_paper_t2", "pi_paper_t3", "pi_tuned", "static_decoupler", "static_decoupler_wc", "dynamic_ideal",
+            "dynamic_simplified", "dynamic_inverted", "dynamic_ideal_mid", "svd"]
+
+
+@pytest.fixture(scope="module")
+def stick_runs():
+    from mimo_cmp import scenarios as S
+    from mimo_cmp.plants.params import Plant
+    from mimo_cmp.registry import design_head, make
+    from mimo_cmp.sim.simulator import simulate
+
+    truth = Plant.default()
+    entry = next(e for e in S.fault_scenarios() if e.name == "fault_valve_stick_c1")
+    return entry, {n: simulate(truth, make(n, design_head(truth)), entry.scenario) for n in PI_BASED}
+
+
+@pytest.mark.parametrize("name", PI_BASED)
+def test_every_pi_based_controller_comes_back_after_the_valve_stick(stick_runs, name):
+    """Issue 13: after the 1 s valve stick, within 0.02 psi of the set point within 2 s of the release."""
+    from mimo_cmp.units import kpa_to_psi
+
+    entry, runs = stick_runs
+    res = runs[name]
+    t_release = entry.params["fault_s"][1]
+    after = res.t >= t_release
+    out = np.any(kpa_to_psi(np.abs(res.p - res.r)) > 0.02, axis=1) & after
+    last_out = res.t[np.nonzero(out)[0][-1]] if out.any() else t_release
+    assert res.t[-1] - t_release >= 2.0 - res.dt - 1e-9  # the run covers the 2 s (last sample 2 s - dt after)
+    assert last_out - t_release < 2.0 and not out[-1], f"{name}: last outside the band at {last_out:.2f} s"

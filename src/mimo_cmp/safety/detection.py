@@ -30,7 +30,8 @@ The tests (each one a flag of :data:`DETECTIONS`; thresholds: :class:`~mimo_cmp.
                   ``|nu| > innovation + model_error TVs`` (slow: drifts);
 ``det_valve``     the same alarm when the chamber did not follow the commands: it moved by less
                   than ``valve_response`` of the model's change ``P`` in that direction, and the
-                  reading is short of its set point in the direction the commands push. (A loop that
+                  reading is short of its set point in the direction the commands push, and did not
+                  move against the commands by more than its noise. (A loop that
                   holds a drifting reading at its set point moves the model away with it: that is
                   the sensor; a loop that pushes and gets nowhere is the valve.)
 
@@ -225,7 +226,12 @@ class FaultDetector:
         # sensor). A loop that holds a drifting reading at its set point moves the model away with it: that
         # is the sensor; a loop that pushes and gets nowhere is the valve.
         alarm = level > 1.0
-        stalled = (np.sign(P) * M < st.valve_response * np.abs(P)) & (np.sign(P) * (r - y0) > th.innovation)
+        # a reading that moved against the commands by more than its noise (the noise part of ``residual``) did
+        # so on its own: the sensor (a stuck valve leaves its chamber where it is)
+        along = np.sign(P) * M
+        noise_move = th.residual - float(np.max(th.valve_gain)) * st.static_error_v
+        stalled = ((along < st.valve_response * np.abs(P)) & (along > -noise_move)
+                   & (np.sign(P) * (r - y0) > th.innovation))
         resid = alarm & ~stalled
         valve = alarm & stalled
         self._alarm = alarm
