@@ -95,6 +95,6 @@ def registered_controllers(option: str, names) -> list:
     if names is None:
         return None
     from mimo_cmp import validation
-    from mimo_cmp.registry import REGISTRY
+    from mimo_cmp.registry import known_names
 
-    return validation.names(option, names, REGISTRY, what="controller")
+    return validation.names(option, names, known_names(), what="controller")
