@@ -302,14 +302,20 @@ def stick_runs():
 
 @pytest.mark.parametrize("name", PI_BASED)
 def test_every_pi_based_controller_comes_back_after_the_valve_stick(stick_runs, name):
-    """Issue 13: after the 1 s valve stick, within 0.02 psi of the set point within 2 s of the release."""
+    """Issue 13: after the 1 s valve stick, within 0.02 psi of the set point within 2 s of the release, on the
+    reading the controller holds; the true pressure within the same band widened by the sensor's error band
+    (zero error, span and drift of the calibrated head's accuracy class, issue 11)."""
+    from mimo_cmp.plants.params import Plant
     from mimo_cmp.units import kpa_to_psi
 
     entry, runs = stick_runs
     res = runs[name]
+    sen = Plant.default().sensor
     t_release = entry.params["fault_s"][1]
     after = res.t >= t_release
-    out = np.any(kpa_to_psi(np.abs(res.p - res.r)) > 0.02, axis=1) & after
-    last_out = res.t[np.nonzero(out)[0][-1]] if out.any() else t_release
+    sensor_band = kpa_to_psi(sen.offset_max + sen.span_max * np.max(res.r) + sen.drift_max * res.t[-1])
     assert res.t[-1] - t_release >= 2.0 - res.dt - 1e-9  # the run covers the 2 s (last sample 2 s - dt after)
-    assert last_out - t_release < 2.0 and not out[-1], f"{name}: last outside the band at {last_out:.2f} s"
+    for signal, band in ((res.y, 0.02), (res.p, 0.02 + sensor_band)):
+        out = np.any(kpa_to_psi(np.abs(signal - res.r)) > band, axis=1) & after
+        last_out = res.t[np.nonzero(out)[0][-1]] if out.any() else t_release
+        assert last_out - t_release < 2.0 and not out[-1], f"{name}: last outside the band at {last_out:.2f} s"

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mimo_cmp.plants.actuators import ValveDeadband, saturate_command
+from mimo_cmp.plants.actuators import Valve, saturate_command
 from mimo_cmp.plants.head import SL_P, SL_VALVE, dynamics, prepare, steady_state
 
 __all__ = ["HeadObserver", "rk4_step"]
@@ -74,7 +74,7 @@ class HeadObserver:
         self.n_substeps = int(n_substeps)
         self.x = None
         self.offset = None
-        self._valve = ValveDeadband(self.act)
+        self._valve = Valve(self.act)  # resolution and hysteresis, as the valves act
 
     @property
     def started(self) -> bool:
@@ -100,7 +100,7 @@ class HeadObserver:
 
     def predict(self):
         """Advance one sample with the command last applied; returns the predicted readings (B, 4), kPa."""
-        self.x = rk4_step(self.x, self._valve.u_eff, self.prm, self.dt / self.n_substeps, self.n_substeps)
+        self.x = rk4_step(self.x, self._valve.u_h, self.prm, self.dt / self.n_substeps, self.n_substeps)
         return self.output()
 
     def output(self):
