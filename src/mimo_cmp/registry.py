@@ -99,6 +99,9 @@ MPC_SETTINGS = {k: getattr(MPCSettings(), k) for k in ("horizon", "q_y", "r_u", 
 #: Registered linear MPC name -> QP backend of :class:`~mimo_cmp.controllers.mpc.MPC`.
 MPC_BACKENDS = {"mpc_osqp": "osqp", "mpc_daqp": "daqp", "mpc_cvxpy": "cvxpy:clarabel", "mpc_casadi": "casadi:qpoases"}
 
+#: Registered re-linearised (LTV) MPC name -> QP backend of :class:`~mimo_cmp.controllers.mpc.ltv.LTVMPC`.
+MPC_LTV_BACKENDS = {"mpc_ltv_daqp": "daqp", "mpc_ltv_osqp": "osqp"}
+
 #: Most designs kept by the session cache (a design is a few kB to a few MB; tuning one takes seconds).
 CACHE_SIZE = 128
 
@@ -224,6 +227,29 @@ def _lqi(plant_or_model, dt=0.01):
     return LQI(dt=dt).design(design_model(plant_or_model))
 
 
+def _lqi_scheduled(plant_or_model, dt=0.01):
+    from mimo_cmp.controllers.scheduled import ScheduledLQI
+
+    if not isinstance(plant_or_model, Plant):
+        raise TypeError("lqi_scheduled is designed on the design head's linearisations over a grid: give a Plant "
+                        f"(design head), not a {type(plant_or_model).__name__}")
+    return ScheduledLQI(head=plant_or_model, dt=dt).design()
+
+
+def _dynamic_scheduled(kind):
+    def make_dynamic_scheduled(plant_or_model, dt=0.01):
+        from mimo_cmp.controllers.scheduled import ScheduledDecoupler
+
+        if not isinstance(plant_or_model, Plant):
+            raise TypeError(f"dynamic_{kind}_scheduled is designed on the design head's linearisations over a grid: "
+                            f"give a Plant (design head), not a {type(plant_or_model).__name__}")
+        fixed = _dynamic(kind)(plant_or_model, dt)  # its loop gains: tuned behind the nominal decoupler
+        return ScheduledDecoupler(head=plant_or_model, kind=kind, kp=fixed.kp, ki=fixed.ki, dt=dt).design()
+
+    make_dynamic_scheduled.__name__ = f"make_dynamic_{kind}_scheduled"
+    return make_dynamic_scheduled
+
+
 def _mpc(backend):
     def make_mpc(plant_or_model, dt=0.01, **overrides):
         from mimo_cmp.controllers.mpc import MPC
@@ -243,9 +269,22 @@ def _nmpc(plant_or_model, dt=0.01, **overrides):
     return NMPC(head=plant_or_model, dt=dt, **overrides).design()
 
 
+def _mpc_ltv(backend):
+    def make_mpc_ltv(plant_or_model, dt=0.01, **overrides):
+        from mimo_cmp.controllers.mpc.ltv import LTVMPC
+
+        if not isinstance(plant_or_model, Plant):
+            raise TypeError("the re-linearised MPC linearises the design head every step: give a Plant (design "
+                            f"head), not a {type(plant_or_model).__name__}")
+        return LTVMPC(head=plant_or_model, backend=backend, dt=dt, **{**MPC_SETTINGS, **overrides}).design()
+
+    make_mpc_ltv.__name__ = f"make_mpc_ltv_{backend.replace(':', '_')}"
+    return make_mpc_ltv
+
+
 def supports_overrides(name) -> bool:
     """Whether :func:`make` accepts hyperparameter overrides for ``name`` (the MPC family)."""
-    return name in MPC_BACKENDS or name == "nmpc"
+    return name in MPC_BACKENDS or name in MPC_LTV_BACKENDS or name == "nmpc"
 
 
 #: name -> factory(plant_or_model, dt) -> designed Controller
@@ -261,7 +300,10 @@ REGISTRY = {
     "dynamic_ideal_mid": _dynamic("ideal", MID_P_OP_PSI, "_mid"),
     "svd": _svd,
     "lqi": _lqi,
+    "lqi_scheduled": _lqi_scheduled,
+    "dynamic_ideal_scheduled": _dynamic_scheduled("ideal"),
     **{name: _mpc(backend) for name, backend in MPC_BACKENDS.items()},
+    **{name: _mpc_ltv(backend) for name, backend in MPC_LTV_BACKENDS.items()},
     "nmpc": _nmpc,
 }
 
@@ -270,6 +312,8 @@ REGISTRY = {
 #: (``None``: designed on no linear model: the PIs' gains, the NMPC's head)
 DESIGN_OP_PSI = {name: DESIGN_P_OP_PSI for name in REGISTRY}
 DESIGN_OP_PSI.update({"pi_paper_t2": None, "pi_paper_t3": None, "pi_tuned": None, "nmpc": None,
+                      **{name: None for name in MPC_LTV_BACKENDS},
+                      "lqi_scheduled": None, "dynamic_ideal_scheduled": None,
                       "dynamic_ideal_mid": MID_P_OP_PSI})
 
 

@@ -307,6 +307,14 @@ class LoopedController(Controller):
     batch size did not change, and assembles :class:`LoopedStepInfo`.
     Subclasses implement :meth:`_designed`, :meth:`_init_member` and
     :meth:`_step_member`.
+
+    Call order. ``reset`` or ``step`` before ``design`` calls :meth:`_design_on_demand`: by
+    default ``design()`` (for controllers whose design needs no argument, e.g. the NMPC on its
+    head); a controller whose design needs a model overrides it to raise ``RuntimeError``
+    (the linear MPC: its design model is never chosen silently). A ``step`` without a
+    ``reset`` since the controller was built or (re)designed starts cleanly from that first
+    measurement, exactly as ``reset()`` without a bumpless start would: no stale state from
+    an earlier run, no ``AttributeError``.
     """
 
     capabilities = Capabilities(batched=False, cost="moderate")
@@ -317,10 +325,20 @@ class LoopedController(Controller):
         self._k = 0
         self._y0 = None
         self._u0 = None
+        self._started = False
 
     @abc.abstractmethod
     def _designed(self) -> bool:
         """Whether :meth:`design` has run."""
+
+    def _design_on_demand(self) -> None:
+        """Called by ``reset``/``step`` before any ``design``: designs with no argument (override to refuse)."""
+        self.design()
+
+    def _restart(self) -> None:
+        """Forget the run (a subclass's ``design`` calls it): the next ``step`` starts from its measurement."""
+        self._members = []
+        self._started = False
 
     @abc.abstractmethod
     def _init_member(self, b, y):
@@ -346,16 +364,17 @@ class LoopedController(Controller):
     def reset(self, *, y0=None, u0=None):
         """Back to the initial state; bumpless at pressures ``y0`` (kPa) held by ``u0`` (V)."""
         if not self._designed():
-            self.design()
+            self._design_on_demand()
         self._start(y0, u0)
         self._k = 0
         self._members = []
         self._info = None
+        self._started = True
 
     def step(self, y, r):
         y, r = self._check_io(y, r)
-        if not self._designed():
-            self.design()
+        if not self._started or not self._designed():
+            # no reset() since the controller was built or designed: start from this measurement
             self.reset()
         single = y.ndim == 1
         Y, R = (y[None, :], r[None, :]) if single else (y, r)

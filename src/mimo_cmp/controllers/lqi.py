@@ -22,7 +22,9 @@ variables about the model's operating point).
   judged from ``Kz``), and a clamp of ``|Kz z|`` to the valve range.
 * Zero set pressure: the zone's valve is vented (``u_min``), as in the
   paper's PI, and its integrator is frozen.
-* Bumpless reset: ``x_hat = x_s(y0)`` and ``z`` such that ``u = u0``.
+* Bumpless reset: ``x_hat = x_s(y0)`` and ``z`` such that ``u = u0``. Without a bumpless
+  start (``reset()``, or a ``step`` right after ``design`` without any ``reset``) the
+  estimate and the integrators start at zero (the design model's operating point).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from mimo_cmp import validation
 from mimo_cmp.controllers.base import Controller, StepInfo
 from mimo_cmp.controllers.decoupling import discrete_design_model
 
-__all__ = ["LQI", "LQIStepInfo"]
+__all__ = ["LQI", "LQIStepInfo", "closed_loop_radius"]
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,18 @@ class LQIStepInfo(StepInfo):
     """:class:`StepInfo` plus which integrators moved."""
 
     integrating: np.ndarray | None = None
+
+
+def closed_loop_radius(md, Kx, Kz, dt):
+    """Spectral radius of the LQI state feedback ``u = -Kx x - Kz z`` on the discrete model ``md``.
+
+    The augmented plant ``(x, z)``, ``z+ = z + dt C x`` (the integrators of the output error); below 1:
+    the loop is stable on ``md`` (with the state known).
+    """
+    n, p = md.n_states, md.n_outputs
+    Aa = np.block([[md.A, np.zeros((n, p))], [dt * md.C, np.eye(p)]])
+    Ba = np.vstack([md.B, np.zeros((p, md.n_inputs))])
+    return float(np.max(np.abs(np.linalg.eigvals(Aa - Ba @ np.hstack([Kx, Kz])))))
 
 
 def _positive(name, v, allow_zero=False):
@@ -82,10 +96,26 @@ class LQI(Controller):
         self.w_x = _positive("w_x", w_x, allow_zero=True)
         self.v_y = _positive("v_y", v_y)
         self.model = None
-        self._xh = None
+        self.reset()
 
     def design(self, model):
+        """Gains and estimator for a linear design model (continuous, or discrete at ``dt``); returns ``self``."""
         md = discrete_design_model(model, self.dt)
+        return self.install(md, *self.gains(md))
+
+    def gains(self, md):
+        """The LQR gains ``Kx`` (4, n), ``Kz`` (4, 4) and the Kalman gain ``L`` (n, 4) of a discrete model.
+
+        Parameters
+        ----------
+        md : LinearModel
+            Discrete at ``dt``, 4 inputs, 4 outputs.
+
+        Raises
+        ------
+        ValueError
+            If a Riccati equation has no stabilising solution, or the closed loop on ``md`` is unstable.
+        """
         if md.n_inputs != 4 or md.n_outputs != 4:
             raise ValueError("LQI drives the 4x4 head: the design model must have 4 inputs and 4 outputs")
         Phi, Gam, C = md.A, md.B, md.C
@@ -100,15 +130,27 @@ class LQI(Controller):
         except (np.linalg.LinAlgError, ValueError) as exc:
             raise ValueError(f"LQI design failed (Riccati equation): {exc}") from None
         K = np.linalg.solve(R + Ba.T @ S @ Ba, Ba.T @ S @ Aa)
-        self.Kx, self.Kz = K[:, :n], K[:, n:]
-        rho = np.max(np.abs(np.linalg.eigvals(Aa - Ba @ K)))
+        rho = closed_loop_radius(md, K[:, :n], K[:, n:], self.dt)
         if not rho < 1:
             raise ValueError(f"LQI closed loop on the design model is unstable (spectral radius {rho})")
         # Kalman filter (filter form): x_{k|k} = x_{k|k-1} + L (y - C x_{k|k-1})
         Qw = self.w_u ** 2 * Gam @ Gam.T + self.w_x ** 2 * np.eye(n)
         Rv = self.v_y ** 2 * np.eye(p)
         Pp = scipy.linalg.solve_discrete_are(Phi.T, C.T, Qw, Rv)
-        self.L = Pp @ C.T @ np.linalg.inv(C @ Pp @ C.T + Rv)
+        L = Pp @ C.T @ np.linalg.inv(C @ Pp @ C.T + Rv)
+        return K[:, :n], K[:, n:], L
+
+    def install(self, md, Kx, Kz, L):
+        """Use the gains ``Kx``, ``Kz``, ``L`` with the discrete model ``md`` (its operating point, targets).
+
+        What :meth:`design` does after :meth:`gains`; a gain-scheduled LQI
+        (:class:`~mimo_cmp.controllers.scheduled.ScheduledLQI`) installs interpolated gains with it.
+        Resets the controller (a step without ``reset`` starts from its first measurement). Returns ``self``.
+        """
+        Phi, Gam, C = md.A, md.B, md.C
+        n, m = Gam.shape
+        p = C.shape[0]
+        self.Kx, self.Kz, self.L = np.asarray(Kx, dtype=float), np.asarray(Kz, dtype=float), np.asarray(L, dtype=float)
         # steady-state targets: [Phi - I, Gam; C, 0] [x; u] = [0; dy]
         M = np.block([[Phi - np.eye(n), Gam], [C, np.zeros((p, m))]])
         T = np.linalg.pinv(M)[:, n:]  # (n + m, p)
@@ -120,6 +162,7 @@ class LQI(Controller):
         self._zbound = np.abs(self._Kz_inv) @ np.full(m, 2 * umax)
         colmax = np.max(np.abs(self.Kz), axis=0, keepdims=True)
         self._Sz = np.where(np.abs(self.Kz) >= 0.01 * colmax, np.sign(-self.Kz), 0.0)  # du_j/dz_i sign
+        self.reset()  # a step without reset() starts from its first measurement
         return self
 
     def reset(self, *, y0=None, u0=None):

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mimo_cmp import validation
+
 STATUSES = ("ok", "inaccurate", "max_iter", "time_limit", "infeasible", "error")
 USABLE = ("ok", "inaccurate")
 
@@ -38,14 +40,78 @@ class SolveResult:
     native_status: str = ""
 
 
+# --- settings: checked by type and range when a backend (and so the controller) is built ---------------
+def _flag(name, v):
+    return validation.boolean(name, v)
+
+
+def _int(lo=None, hi=None):
+    return lambda name, v: validation.integer(name, v, lo=lo, hi=hi)
+
+
+def _real(lo=None, hi=None, lo_open=False, hi_open=False, allow_inf=False):
+    return lambda name, v: validation.real(name, v, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open,
+                                           allow_inf=allow_inf)
+
+
+def _flag_or_int(lo, hi):
+    def check(name, v):
+        if isinstance(v, (bool, np.bool_)):
+            return bool(v)
+        return validation.integer(name, v, lo=lo, hi=hi)
+
+    return check
+
+
+def _choice(*options):
+    return lambda name, v: validation.choice(name, v, options)
+
+
+def _dict(name, v):
+    if not isinstance(v, dict):
+        raise TypeError(f"{name} must be a dict of options, got {v!r}")
+    return dict(v)
+
+
+#: OSQP's settings (osqp 1.x) and what each one may be
+OSQP_SCHEMA = {
+    "eps_abs": _real(lo=0.0), "eps_rel": _real(lo=0.0), "eps_prim_inf": _real(lo=0.0, lo_open=True),
+    "eps_dual_inf": _real(lo=0.0, lo_open=True), "max_iter": _int(lo=1), "polishing": _flag,
+    "polish_refine_iter": _int(lo=0), "warm_starting": _flag, "check_termination": _int(lo=0),
+    "adaptive_rho": _flag_or_int(0, 3), "adaptive_rho_interval": _int(lo=0),
+    "adaptive_rho_tolerance": _real(lo=1.0), "adaptive_rho_fraction": _real(lo=0.0, lo_open=True),
+    "rho": _real(lo=0.0, lo_open=True), "sigma": _real(lo=0.0, lo_open=True),
+    "alpha": _real(lo=0.0, hi=2.0, lo_open=True, hi_open=True), "delta": _real(lo=0.0, lo_open=True),
+    "scaling": _int(lo=0), "scaled_termination": _flag, "verbose": _flag, "time_limit": _real(lo=0.0),
+    "check_dualgap": _flag,
+}
+
+
+def check_settings(owner, settings, schema, *, prefix=None):
+    """``settings`` (dict) checked against ``schema`` (name -> checker): a new dict of normalised values.
+
+    Unknown names raise ``ValueError`` listing the known ones; a value of the wrong type raises
+    ``TypeError``, one out of range ``ValueError``; both messages name the setting as
+    ``solver_settings['NAME']`` of ``owner`` (or ``prefix['NAME']``, for nested options) and the value.
+    """
+    if not isinstance(settings, dict):
+        raise TypeError(f"{owner}: solver_settings must be a dict, got {settings!r}")
+    unknown = set(settings) - set(schema)
+    if unknown:
+        raise ValueError(f"{owner}: unknown solver setting(s) {sorted(map(str, unknown))}; known: {sorted(schema)}")
+    prefix = f"{owner} solver_settings" if prefix is None else prefix
+    return {k: schema[k](f"{prefix}[{k!r}]", v) for k, v in settings.items()}
+
+
 class QPBackend(abc.ABC):
     """One solver instance for one batch member (holds the warm start).
 
     Parameters
     ----------
     settings : dict, optional
-        Solver settings; unknown keys are rejected by the solver where it
-        can, and by :meth:`check_settings` otherwise.
+        Solver settings over :attr:`DEFAULTS`, each checked by type and range against
+        :attr:`SCHEMA` when the backend is built (:func:`check_settings`): a controller with a
+        bad setting is refused when it is constructed, not at its first solve.
     """
 
     #: registry name
@@ -53,15 +119,16 @@ class QPBackend(abc.ABC):
     #: settings used unless overridden (recorded in manifests)
     DEFAULTS: dict = {}
 
-    def __init__(self, settings=None):
-        settings = {} if settings is None else dict(settings)
-        unknown = set(settings) - set(self.DEFAULTS) - set(self.EXTRA_KEYS)
-        if unknown:
-            raise ValueError(f"{self.name}: unknown solver setting(s) {sorted(unknown)}; known: {sorted(self.DEFAULTS)}")
-        self.settings = {**self.DEFAULTS, **settings}
+    #: setting name -> checker ``(qualified_name, value) -> value`` (type and range); names outside it are refused
+    SCHEMA: dict = {}
 
-    #: keys accepted in addition to DEFAULTS
-    EXTRA_KEYS: tuple = ()
+    def __init__(self, settings=None):
+        settings = {} if settings is None else settings
+        self.settings = {**self.DEFAULTS, **check_settings(self.name, settings, self.SCHEMA)}
+        self._check_combination()
+
+    def _check_combination(self):
+        """Checks that involve several settings (after the per-setting ones); default none."""
 
     @abc.abstractmethod
     def setup(self, form, g, lba, uba, z0=None) -> None:
@@ -70,6 +137,14 @@ class QPBackend(abc.ABC):
     @abc.abstractmethod
     def _solve(self, g, lba, uba) -> SolveResult:
         """Update the vectors, solve warm-started."""
+
+    def set_matrices(self, H=None, A=None) -> None:
+        """New values of ``H`` (n, n) and ``A`` (m, n) for the next :meth:`solve` (same shapes and pattern).
+
+        For the re-linearised MPC, whose QP keeps its structure and changes its numbers every
+        step. Backends that cannot change their matrices raise ``NotImplementedError``.
+        """
+        raise NotImplementedError(f"{self.name} cannot update its QP matrices")
 
     def solve(self, g, lba, uba) -> SolveResult:
         """Solve; never raises (an exception becomes status ``"error"``)."""

@@ -7,11 +7,26 @@ daqp, hpipm). Symbolic code stays here: the formulation is plain NumPy.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+import tempfile
 import time
 
 import numpy as np
 
-from mimo_cmp.controllers.mpc.backends import QPBackend, SolveResult, _osqp_status
+from mimo_cmp.controllers.mpc.backends import (
+    OSQP_SCHEMA,
+    QPBackend,
+    SolveResult,
+    _choice,
+    _dict,
+    _flag,
+    _int,
+    _osqp_status,
+    _real,
+    check_settings,
+)
 
 _PLUGIN_DEFAULTS = {
     # qpOASES: the MPC "mpc" preset, warm start through the previous working set
@@ -28,11 +43,91 @@ _PLUGIN_DEFAULTS = {
 }
 
 
+#: the licence banner qpOASES prints on standard output whenever a solver is created (whatever its
+#: ``printLevel``); :func:`_without_banner` removes exactly these lines and passes anything else on
+QPOASES_BANNER = (
+    "qpOASES -- An Implementation of the Online Active Set Strategy.",
+    "Copyright (C) 2007-2015 by Hans Joachim Ferreau, Andreas Potschka,",
+    "Christian Kirches et al. All rights reserved.",
+    "qpOASES is distributed under the terms of the",
+    "GNU Lesser General Public License 2.1 in the hope that it will be",
+    "useful, but WITHOUT ANY WARRANTY; without even the implied warranty",
+    "of MERCHANTABILITY or FITNESS FOR A PARTICULAR PURPOSE.",
+    "See the GNU Lesser General Public License for more details.",
+)
+
+
+@contextlib.contextmanager
+def _without_banner(banner=QPOASES_BANNER):
+    """Capture the C-level standard output (file descriptor 1) around a solver's creation; drop the banner.
+
+    Only the creation is wrapped: solver errors raise exceptions (untouched), standard error is
+    not redirected, and every captured line that is not a line of ``banner`` (nor blank) is written
+    back to standard output. Where file descriptor 1 cannot be duplicated (no real stdout), nothing
+    is redirected.
+    """
+    import ctypes
+
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError, AttributeError):
+        yield
+        return
+    libc = ctypes.CDLL(None)
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        os.dup2(tmp.fileno(), 1)
+        try:
+            yield
+        finally:
+            libc.fflush(None)  # the C library buffers printf when stdout is not a terminal
+            os.dup2(saved, 1)
+            os.close(saved)
+            tmp.seek(0)
+            text = tmp.read().decode(errors="replace")
+    keep = [ln for ln in text.splitlines() if ln.strip() and ln.strip() not in banner]
+    if keep:
+        sys.stdout.write("\n".join(keep) + "\n")
+        sys.stdout.flush()
+
+
 def available_plugins():
     """CasADi QP plugins installed here."""
     import casadi as ca
 
     return [p for p in _PLUGIN_DEFAULTS if ca.has_conic(p)]
+
+
+#: options every ``casadi.conic`` takes besides its plugin's own (Function options), and their checkers
+_GENERIC_OPTIONS = {"error_on_fail": _flag, "verbose": _flag, "print_time": _flag, "print_problem": _flag,
+                    "record_time": _flag}
+#: ranges of the plugin options this package sets by default (their type is checked for every option)
+_RANGES = {
+    "qpoases": {"nWSR": _int(lo=1), "terminationTolerance": _real(lo=0.0, lo_open=True),
+                "printLevel": _choice("none", "low", "medium", "high", "tabular", "debug_iter")},
+    "qrqp": {"max_iter": _int(lo=1)},
+}
+_TYPE_CHECKS = {"OT_BOOL": _flag, "OT_INT": _int(), "OT_DOUBLE": _real(allow_inf=True), "OT_DICT": _dict}
+
+
+def _string(name, v):
+    if not isinstance(v, str):
+        raise TypeError(f"{name} must be a string, got {v!r}")
+    return v
+
+
+def _plugin_schema(plugin):
+    """Name -> checker of every option of the CasADi conic ``plugin`` (its type from CasADi, known ranges)."""
+    import casadi as ca
+
+    schema = dict(_GENERIC_OPTIONS)
+    for name in ca.conic_options(plugin):
+        schema[name] = _TYPE_CHECKS.get(ca.conic_option_type(plugin, name), _string if
+                                        ca.conic_option_type(plugin, name) == "OT_STRING" else (lambda n, v: v))
+    schema.update(_RANGES.get(plugin, {}))
+    if plugin == "osqp":  # the OSQP options themselves, as for the OSQP backend
+        schema["osqp"] = lambda name, v: check_settings(name, _dict(name, v), OSQP_SCHEMA, prefix=name)
+    return schema
 
 
 class CasadiQPBackend(QPBackend):
@@ -47,7 +142,6 @@ class CasadiQPBackend(QPBackend):
     """
 
     name = "casadi"
-    EXTRA_KEYS = ()
 
     def __init__(self, settings=None, *, plugin="qpoases"):
         import casadi as ca
@@ -58,21 +152,32 @@ class CasadiQPBackend(QPBackend):
             raise ValueError(f"CasADi QP plugin {plugin!r} is not installed; available: {available_plugins()}")
         self.plugin = plugin
         self.DEFAULTS = dict(_PLUGIN_DEFAULTS[plugin])
-        self.EXTRA_KEYS = tuple(settings or ())  # plugin options are checked by CasADi itself
-        super().__init__(settings)
+        self.SCHEMA = _plugin_schema(plugin)
         self.name = f"casadi:{plugin}"
+        super().__init__(settings)
 
     def setup(self, form, g, lba, uba, z0=None):
         import casadi as ca
 
         H = ca.DM(form.H)
         A = ca.DM(form.Acon)
-        self._solver = ca.conic("mpc_qp", self.plugin, {"h": H.sparsity(), "a": A.sparsity()}, dict(self.settings))
+        with _without_banner():
+            self._solver = ca.conic("mpc_qp", self.plugin, {"h": H.sparsity(), "a": A.sparsity()},
+                                    dict(self.settings))
         self._H, self._A = H, A
         self._lbx, self._ubx = ca.DM(form.lbx), ca.DM(form.ubx)
         self._x0 = None
         self._lam_x0 = None
         self._lam_a0 = None
+
+    def set_matrices(self, H=None, A=None):
+        """New ``H``, ``A`` values for the next solve (``casadi.conic`` takes them with every call)."""
+        import casadi as ca
+
+        if H is not None:
+            self._H = ca.DM(np.asarray(H))
+        if A is not None:
+            self._A = ca.DM(np.asarray(A))
 
     def _solve(self, g, lba, uba):
         t0 = time.perf_counter()

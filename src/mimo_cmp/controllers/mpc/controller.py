@@ -156,7 +156,16 @@ class MPC(LoopedController):
 
     # --- design ------------------------------------------------------------------
     def design(self, model=None):
-        """Build the QP matrices and the Kalman filter for ``model`` (default: the paper's model)."""
+        """Build the QP matrices and the Kalman filter for ``model``.
+
+        Parameters
+        ----------
+        model : LinearModel, optional
+            The design model (continuous or discrete at ``dt``, 4 inputs, 4 outputs). ``None``:
+            the paper's diagonal model (:func:`~mimo_cmp.controllers.mpc.formulation.default_design_model`),
+            asked for explicitly by calling ``design()``; ``reset``/``step`` before any ``design``
+            raise ``RuntimeError`` instead of choosing it.
+        """
         model = default_design_model() if model is None else model
         self.form = f = MPCFormulation(model, self.settings, dt=self.dt, u_min=self.u_min, u_max=self.u_max)
         self.qp = SparseForm(f) if self.qp_form == "sparse" else f
@@ -182,7 +191,7 @@ class MPC(LoopedController):
         self._K_y_op = self.kalman_gain @ f.y_op  # constant parts of the estimator's updates
         self._Ba_u_op = self._Ba @ f.u_op
         self._du_buf = np.empty(f.nU)
-        self._members = []
+        self._restart()
         return self
 
     def set_preview(self, recipe=None, setpoints=None):
@@ -226,6 +235,11 @@ class MPC(LoopedController):
 
     def _designed(self) -> bool:
         return self.form is not None
+
+    def _design_on_demand(self):
+        raise RuntimeError(f"{self.name}: call design(model) before reset() or step(): the design model "
+                           "(the design head's linearisation, an identified model, or the paper's model with "
+                           "design()) is never chosen silently")
 
     def reset(self, *, y0=None, u0=None):
         """Back to the initial state; bumpless at pressures ``y0`` (kPa) held by ``u0`` (V)."""

@@ -13,11 +13,21 @@ import time
 
 import numpy as np
 
-from mimo_cmp.controllers.mpc.backends import QPBackend, SolveResult
+from mimo_cmp.controllers.mpc.backends import OSQP_SCHEMA, QPBackend, SolveResult, _int, _real
 
 _SOLVER_DEFAULTS = {
     "OSQP": {"eps_abs": 1e-5, "eps_rel": 1e-5, "max_iter": 4000, "polishing": False, "warm_starting": True},
     "CLARABEL": {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8, "max_iter": 200},
+}
+
+#: what each solver's keyword arguments may be (cvxpy passes them to the solver)
+_SOLVER_SCHEMA = {
+    "OSQP": {k: OSQP_SCHEMA[k] for k in ("eps_abs", "eps_rel", "eps_prim_inf", "eps_dual_inf", "max_iter",
+                                         "polishing", "warm_starting", "rho", "sigma", "alpha", "scaling",
+                                         "check_termination", "adaptive_rho", "time_limit")},
+    "CLARABEL": {"tol_gap_abs": _real(lo=0.0, lo_open=True), "tol_gap_rel": _real(lo=0.0, lo_open=True),
+                 "tol_feas": _real(lo=0.0, lo_open=True), "max_iter": _int(lo=1),
+                 "time_limit": _real(lo=0.0, lo_open=True, allow_inf=True)},
 }
 
 
@@ -38,12 +48,14 @@ class CvxpyBackend(QPBackend):
             raise ValueError(f"unsupported cvxpy solver {solver!r}; choose one of {sorted(_SOLVER_DEFAULTS)}")
         self.solver = solver
         self.DEFAULTS = dict(_SOLVER_DEFAULTS[solver])
-        super().__init__(settings)
+        self.SCHEMA = _SOLVER_SCHEMA[solver]
         self.name = f"cvxpy:{solver.lower()}"
+        super().__init__(settings)
 
     def setup(self, form, g, lba, uba, z0=None):
         import cvxpy as cp
 
+        self._form, self._lba_last, self._uba_last = form, lba, uba
         n = form.n
         # H = L L' for the condensed form (R and the slack block make it definite); the sparse
         # form's H is only semidefinite: a symmetric square root then
@@ -68,6 +80,15 @@ class CvxpyBackend(QPBackend):
         self._prob = cp.Problem(obj, cons)
         if not self._prob.is_dpp():
             raise RuntimeError("the MPC problem is not DPP")
+
+    def set_matrices(self, H=None, A=None):
+        """New ``H``, ``A``: the problem is built again (slow; for checks, not for a control loop)."""
+        import types
+
+        f = self._form
+        self.setup(types.SimpleNamespace(n=f.n, H=f.H if H is None else np.asarray(H),
+                                         Acon=f.Acon if A is None else np.asarray(A), lbx=f.lbx, ubx=f.ubx),
+                   self._g.value, self._lba_last, self._uba_last)
 
     def _solve(self, g, lba, uba):
         import cvxpy as cp

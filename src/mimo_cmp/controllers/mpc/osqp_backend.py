@@ -51,7 +51,7 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 
-from mimo_cmp.controllers.mpc.backends import QPBackend, SolveResult, _osqp_status
+from mimo_cmp.controllers.mpc.backends import OSQP_SCHEMA, QPBackend, SolveResult, _flag, _osqp_status
 
 #: OSQP's infinity (``osqp.constant("OSQP_INFTY")``)
 _INF = 1e30
@@ -106,6 +106,13 @@ class OSQPBackend(QPBackend):
         "shift_warm_start": True,
         "lq_warm_start": True,
     }
+    SCHEMA = {**OSQP_SCHEMA, "shift_warm_start": _flag, "lq_warm_start": _flag}
+
+    def _check_combination(self):
+        st = self.settings
+        if st["eps_abs"] == 0 and st["eps_rel"] == 0:
+            raise ValueError(f"{self.name}: solver_settings eps_abs and eps_rel are both 0: OSQP could never "
+                             "terminate on its tolerances; give one of them > 0")
 
     def setup(self, form, g, lba, uba, z0=None):
         import osqp
@@ -114,16 +121,31 @@ class OSQPBackend(QPBackend):
         # simple bounds become identity rows (only for variables that have one)
         bounded = np.flatnonzero(np.isfinite(form.lbx) | np.isfinite(form.ubx))
         self._nb = nb = bounded.size
-        ident = sp.csc_matrix((np.ones(nb), (np.arange(nb), bounded)), shape=(nb, n))
-        A = sp.vstack([ident, sp.csc_matrix(form.Acon)], format="csc")
+        self._tv = tv = bool(getattr(form, "time_varying", False))
+        if tv:
+            # the re-linearised MPC: a fixed pattern (explicit zeros kept), values updated every step
+            self._A_full = np.zeros((nb + form.m, n))
+            self._A_full[np.arange(nb), bounded] = 1.0
+            self._A_full[nb:] = form.Acon
+            pat = np.zeros_like(self._A_full, dtype=bool)
+            pat[np.arange(nb), bounded] = True
+            pat[nb:] = form.A_pattern
+            A, self._A_idx = _pattern_csc(self._A_full, pat)
+            P, self._P_idx = _pattern_csc(form.H, np.triu(form.H_pattern))
+            self._pending = None
+        else:
+            ident = sp.csc_matrix((np.ones(nb), (np.arange(nb), bounded)), shape=(nb, n))
+            A = sp.vstack([ident, sp.csc_matrix(form.Acon)], format="csc")
+            P = sp.triu(sp.csc_matrix(form.H), format="csc")
         self._l = np.maximum(np.concatenate([form.lbx[bounded], lba]), -_INF)
         self._u = np.minimum(np.concatenate([form.ubx[bounded], uba]), _INF)
         solver = osqp.OSQP()
         settings = dict(self.settings)
         shift = settings.pop("shift_warm_start")
         lq = settings.pop("lq_warm_start")
-        solver.setup(P=sp.triu(sp.csc_matrix(form.H), format="csc"), q=g, A=A, l=self._l, u=self._u, **settings)
+        solver.setup(P=P, q=g, A=A, l=self._l, u=self._u, **settings)
         self._solver = solver
+        self._form = form
         self._rho = float(settings["rho"])
         self._reset_rho = bool(settings["adaptive_rho"])
         self._ext = solver._solver  # the compiled solver: update_data_vec, warm_start, solve, info, solution
@@ -133,7 +155,8 @@ class OSQPBackend(QPBackend):
         self._ct_now = self._ct
         pos = np.full(n, -1)  # OSQP row of each variable's bound (-1: none)
         pos[bounded] = np.arange(nb)
-        maps = _WarmStartMaps.of(form) if (lq or shift) else None
+        # the candidate and the re-simulation are maps of constant matrices: not for a time-varying QP
+        maps = _WarmStartMaps.of(form) if (lq or shift) and not tv else None
         self._maps = maps if maps is not None and maps.ok else None
         self._lq = bool(lq) and self._maps is not None
         if self._lq:
@@ -161,6 +184,23 @@ class OSQPBackend(QPBackend):
             y0[slack_rows] = -form.g0[bounded][slack_rows]
             self._ext.warm_start(np.asarray(z0, dtype=float), y0)
 
+    def set_matrices(self, H=None, A=None):
+        """New values of ``H`` and ``A`` (a time-varying form: same pattern), for the next solve.
+
+        ``H`` is passed on only when the form says it changed (``form.H_changed``: the re-linearised MPC's
+        terminal weight changes only with its target); OSQP then refactorises its KKT matrix.
+        """
+        if not self._tv:
+            raise NotImplementedError("osqp: matrices of a constant QP form cannot change (set it up again)")
+        Px = None
+        if H is not None and getattr(self._form, "H_changed", True):
+            Px = H[self._P_idx]
+        Ax = None
+        if A is not None:
+            self._A_full[self._nb:] = A
+            Ax = self._A_full[self._A_idx]
+        self._pending = (Px, Ax)
+
     def _solve(self, g, lba, uba):
         t0 = time.perf_counter()
         ext = self._ext
@@ -168,7 +208,17 @@ class OSQPBackend(QPBackend):
         np.maximum(lba, -_INF, out=self._l[nb:])
         np.minimum(uba, _INF, out=self._u[nb:])
         how = "previous"
-        if self._lq and self._candidate(g, lba, uba):
+        if self._tv:
+            if self._pending is not None:
+                Px, Ax = self._pending
+                ext.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
+                self._pending = None
+            # the nominal plan and its states (they satisfy the model rows exactly), the duals shifted
+            sol = ext.solution
+            y = sol.y[self._shift[1]] if (self._can_shift and self._shift is not None) else np.zeros(self._l.size)
+            ext.warm_start(np.array(self._form.primal_guess, dtype=float), y)
+            how = "nominal"
+        elif self._lq and self._candidate(g, lba, uba):
             ext.warm_start(self._x, self._y)
             how = "lq"
         elif self._can_shift:
@@ -214,6 +264,21 @@ class OSQPBackend(QPBackend):
         y[self._y_eq_rows] = lam
         y[self._y_slack_rows] = -g[self._y_slack_g]
         return True
+
+
+def _pattern_csc(dense, pattern):
+    """``dense`` as a CSC matrix with exactly the entries of ``pattern`` (zeros kept), and their index.
+
+    Returns
+    -------
+    M : scipy.sparse.csc_matrix
+    idx : (rows, cols) tuple of int arrays
+        ``dense[idx]`` are the values of ``M.data``, in its order (by column, then row).
+    """
+    cols, rows = np.nonzero(pattern.T)  # column-major: by column, then row
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=dense.shape[1]))])
+    M = sp.csc_matrix((dense[rows, cols].astype(float), rows.astype(np.int64), indptr), shape=dense.shape)
+    return M, (rows, cols)
 
 
 class _WarmStartMaps:
