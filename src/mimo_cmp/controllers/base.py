@@ -31,7 +31,9 @@ from __future__ import annotations
 
 import abc
 import inspect
+import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -215,10 +217,13 @@ class Controller(abc.ABC):
             r = np.broadcast_to(r, y.shape) if r.shape == (4,) else r
             if r.shape != y.shape:
                 raise ValueError(f"r must have the shape of y {y.shape}, got {r.shape}")
-        if not np.isfinite(y).all():
-            raise ValueError("measurement y contains NaN or inf")
-        if not np.isfinite(r).all():
-            raise ValueError("reference r contains NaN or inf")
+        # one product for the usual case: a NaN or inf anywhere in y or r makes y . r non-finite (inf * 0
+        # is NaN); the exact checks only then (they also pass an overflow of huge finite values)
+        if not math.isfinite(y @ r if y.ndim == 1 else float(np.vdot(y, r))):
+            if not np.isfinite(y).all():
+                raise ValueError("measurement y contains NaN or inf")
+            if not np.isfinite(r).all():
+                raise ValueError("reference r contains NaN or inf")
         return y, r
 
 
@@ -272,9 +277,10 @@ class LoopedStepInfo(StepInfo):
     reference_clipped: np.ndarray | None = None
 
 
-@dataclass(frozen=True)
-class MemberStep:
+class MemberStep(NamedTuple):
     """What :meth:`LoopedController._step_member` returns for one batch member.
+
+    A named tuple (built once per member and step: cheaper than a frozen dataclass).
 
     Attributes
     ----------
@@ -287,6 +293,8 @@ class MemberStep:
     slack : float, kPa
     clipped : bool
         The set pressure was replaced by the closest admissible one.
+    saturated : (4,) bool ndarray, optional
+        Command at a valve limit (``None``: the loop works it out from ``u``).
     """
 
     u: np.ndarray
@@ -296,6 +304,27 @@ class MemberStep:
     solve_time: float
     slack: float
     clipped: bool
+    saturated: np.ndarray | None = None
+
+
+#: read-only one-member flags shared by the records of one-run steps (never written: safe to share)
+_ONE_FALSE = np.zeros(1, dtype=bool)
+_ONE_FALSE.setflags(write=False)
+_ONE_TRUE = np.ones(1, dtype=bool)
+_ONE_TRUE.setflags(write=False)
+
+
+def _looped_info(sat, status, fallback, iterations, solve_time, statuses, fallbacks, slacks, clipped, single):
+    """A :class:`LoopedStepInfo`, built without the frozen dataclass's per-field ``__setattr__`` (once per step).
+
+    The same record as ``LoopedStepInfo(...)`` with these fields (``flags`` ``None``); the loop makes one
+    per sample, and the frozen ``__init__`` costs a few microseconds of a 30-microsecond step.
+    """
+    info = object.__new__(LoopedStepInfo)
+    info.__dict__.update(saturated=sat[0] if single else sat, status=status, fallback=fallback,
+                         iterations=iterations, solve_time=solve_time, flags=None, statuses=statuses,
+                         fallbacks=fallbacks, slack=slacks, reference_clipped=clipped)
+    return info
 
 
 class LoopedController(Controller):
@@ -377,12 +406,25 @@ class LoopedController(Controller):
             # no reset() since the controller was built or designed: start from this measurement
             self.reset()
         single = y.ndim == 1
-        Y, R = (y[None, :], r[None, :]) if single else (y, r)
-        B = Y.shape[0]
+        B = 1 if single else y.shape[0]
         if not self._members:
-            self._members = [self._init_member(b, Y) for b in range(B)]
+            self._members = [self._init_member(b, y[None, :] if single else y) for b in range(B)]
         elif len(self._members) != B:
             raise ValueError(f"batch size changed from {len(self._members)} to {B} without reset()")
+        if B == 1:  # one run (the drivers' case): no batch arrays to fill
+            o = self._step_member(self._members[0], y if single else y[0], r if single else r[0])
+            self._k += 1
+            u = o.u
+            sat = o.saturated if o.saturated is not None else (u <= self.u_min + 1e-9) | (u >= self.u_max - 1e-9)
+            info = object.__new__(LoopedStepInfo)  # see _looped_info
+            info.__dict__.update(saturated=sat if single else sat[None, :], status=o.status,
+                                 fallback=bool(o.fallback), iterations=o.iterations, solve_time=o.solve_time,
+                                 flags=None, statuses=(o.status,), fallbacks=_ONE_TRUE if o.fallback else _ONE_FALSE,
+                                 slack=np.array([o.slack], dtype=float),
+                                 reference_clipped=_ONE_TRUE if o.clipped else _ONE_FALSE)
+            self._info = info
+            return u.copy() if single else u[None, :].copy()
+        Y, R = y, r
         U = np.empty((B, 4))
         statuses, fallbacks = [], np.zeros(B, bool)
         slacks, clipped = np.zeros(B), np.zeros(B, bool)
@@ -397,11 +439,8 @@ class LoopedController(Controller):
         self._k += 1
         bad = [s for s in statuses if s != "ok"]
         sat = (U <= self.u_min + 1e-9) | (U >= self.u_max - 1e-9)
-        self._info = LoopedStepInfo(
-            saturated=sat[0] if single else sat, status=bad[0] if bad else "ok", fallback=bool(fallbacks.any()),
-            iterations=iters, solve_time=t_solve, statuses=tuple(statuses), fallbacks=fallbacks, slack=slacks,
-            reference_clipped=clipped,
-        )
+        self._info = _looped_info(sat, bad[0] if bad else "ok", bool(fallbacks.any()), iters, t_solve,
+                                  tuple(statuses), fallbacks, slacks, clipped, single)
         return U[0] if single else U
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import abc
 import time
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -29,9 +29,11 @@ STATUSES = ("ok", "inaccurate", "max_iter", "time_limit", "infeasible", "error")
 USABLE = ("ok", "inaccurate")
 
 
-@dataclass(frozen=True)
-class SolveResult:
-    """Outcome of one QP solve: ``z`` (or ``None``), status, iterations, wall time (s)."""
+class SolveResult(NamedTuple):
+    """Outcome of one QP solve: ``z`` (or ``None``), status, iterations, wall time (s), the solver's own status.
+
+    A named tuple (one per solve: cheaper to build than a frozen dataclass).
+    """
 
     z: np.ndarray | None
     status: str
@@ -137,6 +139,39 @@ class QPBackend(abc.ABC):
     @abc.abstractmethod
     def _solve(self, g, lba, uba) -> SolveResult:
         """Update the vectors, solve warm-started."""
+
+    #: ``True`` for an active-set method whose successful solution satisfies every constraint to its own
+    #: tolerance (far below the controller's plan check, which then only checks that it is finite)
+    EXACT = False
+
+    def vector_layout(self, form):
+        """Where this backend keeps ``g``, ``lba``, ``uba`` of ``form``, for a controller that fills them in place.
+
+        Returns
+        -------
+        (L, c) or None
+            ``L`` (k, n + 2m) and ``c`` (k,): the backend reads its per-step numbers from one buffer
+            ``L [g; lba; uba] + c`` after :meth:`attach` (a row of a missing bound has ``L`` zero and
+            the backend's stand-in for infinity in ``c``; the simple bounds are constants). The
+            controller computes the buffer in the same matrix-vector product as its estimator.
+            ``None``: not supported (the controller passes the vectors to :meth:`solve`).
+        """
+        return None
+
+    def attach(self, buffer) -> None:
+        """Read the vectors from ``buffer`` (laid out as :meth:`vector_layout` says) in :meth:`solve_attached`."""
+        raise NotImplementedError(f"{self.name} has no in-place vectors")
+
+    def solve_attached(self) -> SolveResult:
+        """Solve with the vectors in the attached buffer; never raises (an exception becomes ``"error"``)."""
+        t0 = time.perf_counter()
+        try:
+            return self._solve_attached()
+        except Exception as exc:  # a solver crash must not stop the control loop
+            return SolveResult(None, "error", 0, time.perf_counter() - t0, native_status=f"{type(exc).__name__}: {exc}")
+
+    def _solve_attached(self) -> SolveResult:
+        raise NotImplementedError(f"{self.name} has no in-place vectors")
 
     def set_matrices(self, H=None, A=None) -> None:
         """New values of ``H`` (n, n) and ``A`` (m, n) for the next :meth:`solve` (same shapes and pattern).

@@ -22,13 +22,14 @@ One step, per batch member ``b``:
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 
 import numpy as np
 import scipy.linalg
 
 from mimo_cmp.controllers.base import Capabilities, LoopedController, MemberStep
-from mimo_cmp.controllers.mpc.backends import USABLE
+from mimo_cmp.controllers.mpc.backends import USABLE, QPBackend, SolveResult
 from mimo_cmp.controllers.mpc.formulation import (
     N_SLACK,
     N_U,
@@ -55,10 +56,52 @@ BACKEND_COST = {"daqp": "fast", "osqp": "moderate", "casadi": "moderate", "cvxpy
 #: the limits a driver may set per scenario (kPa): the chamber pressure and the wall differential limits
 DRIVER_SETTINGS = frozenset({"p_max", "dp_max"})
 
+# the reductions of the step, without NumPy's Python-level wrappers of ``ndarray.min`` etc. (a few
+# microseconds each on a 30-microsecond step)
+_MIN, _MAX, _SUM = np.minimum.reduce, np.maximum.reduce, np.add.reduce
+
 #: a returned plan that violates a hard limit by more than this is rejected as garbage, V;
 #: smaller violations (first-order solvers meet constraints only to their tolerance) are
 #: removed by projecting the applied command onto the limits
 _CHECK_TOL = 1e-2
+
+
+def _compiled_post(na, n, nbuf, i_lo, i_hi, nU):
+    """The tail of the fast step as one compiled function, or ``None`` (no compiler: the NumPy tail).
+
+    ``post(z (n), buf (nbuf), T (na x na+5), prm (8)) -> (v (na + 13), aux (11))`` with ``prm = [u_op,
+    u_min, u_max, du_max, 0]``: the first command ``u = clip(z[:4] + u_op, max(lo, u_min), min(hi, u_max))``
+    (``lo``, ``hi``: the rate-limited box in the product), the next member vector ``v = [T [xa+; u; 1],
+    0, u, 0, 1]``, and ``aux = [u, max(slack), sum(z), saturated, violation]`` (violation: the plan's
+    largest excess over the command range and the rate limit, what :meth:`MPC._valid_plan` checks). It does what the NumPy tail of
+    :meth:`MPC._step_member` does, in one call instead of about a dozen (each a microsecond or two).
+    Compiled by :func:`mimo_cmp.codegen.compile_function` (cached on disk per size); CasADi's VM
+    would be slower than NumPy, so without a compiler the NumPy tail is used.
+    """
+    import casadi as ca
+
+    from mimo_cmp.codegen import compile_function
+
+    z = ca.SX.sym("z", n)
+    buf = ca.SX.sym("buf", nbuf)
+    T = ca.SX.sym("T", na, na + 5)
+    prm = ca.SX.sym("prm", N_U + 4)  # u_op, u_min, u_max, du_max, (unused)
+    u_min, u_max, du_max = prm[N_U], prm[N_U + 1], prm[N_U + 2]
+    lo = ca.fmax(buf[i_lo:i_lo + N_U], u_min)
+    hi = ca.fmin(buf[i_hi:i_hi + N_U], u_max)
+    u = ca.fmin(ca.fmax(z[:N_U] + prm[:N_U], lo), hi)
+    xn = ca.mtimes(T, ca.vertcat(buf[:na], u, 1))
+    v = ca.vertcat(xn, ca.DM.zeros(N_U), u, ca.DM.zeros(N_U), 1)
+    sat = ca.vertcat(*[ca.logic_or(u[i] <= u_min + 1e-9, u[i] >= u_max - 1e-9) for i in range(N_U)])
+    # the plan's largest violation of the hard limits (what _valid_plan checks): range and rate
+    U = ca.reshape(z[:nU], N_U, nU // N_U) + ca.repmat(prm[:N_U], 1, nU // N_U)  # column j: u_j
+    u_prev = (buf[i_lo:i_lo + N_U] + buf[i_hi:i_hi + N_U]) / 2  # the box is u_prev -+ du_max
+    dU = ca.horzcat(U[:, 0] - u_prev, U[:, 1:] - U[:, :-1])
+    viol = ca.mmax(ca.vertcat(ca.vec(u_min - U), ca.vec(U - u_max), ca.vec(ca.fabs(dU) - du_max)))
+    aux = ca.vertcat(u, ca.mmax(z[n - N_SLACK:]), ca.sum1(z), sat, viol)
+    f = ca.Function(f"mpc_post_{na}_{n}_{nbuf}_{i_lo}_{i_hi}", [z, buf, T, prm], [v, aux])
+    cf = compile_function(f)
+    return cf if cf.mode == "compiled" else None
 
 
 def make_backend(name, settings=None):
@@ -84,16 +127,39 @@ def make_backend(name, settings=None):
 
 
 class _Member:
-    """Per-run state: estimate, last command, last plan, solver instance."""
+    """Per-run state: estimate, last command, last plan, solver instance, the step's buffers.
 
-    __slots__ = ("xa", "u_prev", "plan", "plan_age", "backend")
+    ``v`` is the member vector of :meth:`MPC._build_step_maps` (the predicted estimate ``xa`` and the
+    last command ``u_prev`` live in it), ``buf`` the output of its product.
+    """
 
-    def __init__(self):
-        self.xa = None
-        self.u_prev = None
-        self.plan = None
+    __slots__ = ("v", "buf", "xa", "u_prev", "_z", "_plan", "_op", "plan_age", "backend", "attached", "raw")
+
+    def __init__(self, u_op_tiled=None, N=0):
+        self.v = self.buf = self.xa = self.u_prev = None
+        self._z = self._plan = None
+        self._op = (u_op_tiled, N)
         self.plan_age = 0
         self.backend = None
+        self.attached = None  # the backend that reads its vectors from ``buf`` (None: none yet)
+        self.raw = None  # the compiled tail of the step (mimo_cmp.codegen.RawCall), if any
+
+    @property
+    def plan(self):
+        """The last valid plan ``(N, 4)`` V (absolute), made from the solution only when asked for (a fallback)."""
+        if self._plan is None and self._z is not None:
+            u_op_tiled, N = self._op
+            self._plan = (self._z[:u_op_tiled.size] + u_op_tiled).reshape(N, N_U)
+        return self._plan
+
+    @plan.setter
+    def plan(self, value):
+        self._plan = None if value is None else np.asarray(value)
+        self._z = None
+
+    def keep(self, z):
+        """Keep the solution ``z`` as the plan (materialised by :attr:`plan` if a fallback needs it)."""
+        self._z, self._plan = z, None
 
 
 class MPC(LoopedController):
@@ -191,8 +257,92 @@ class MPC(LoopedController):
         self._K_y_op = self.kalman_gain @ f.y_op  # constant parts of the estimator's updates
         self._Ba_u_op = self._Ba @ f.u_op
         self._du_buf = np.empty(f.nU)
+        self._build_step_maps()
         self._restart()
         return self
+
+    def _build_step_maps(self):
+        """The per-step arithmetic as two matrix-vector products (the fast path of a held reference).
+
+        Member vector ``v = [xa (na), y (4), u_prev (4), r (4), 1]`` (``xa``: the predicted augmented
+        estimate, absolute ``y``, ``u_prev``, ``r``). One product ``buf = W v`` gives, in this order:
+        the measurement-updated estimate ``xa+`` (na), a slot for the applied command (4, filled after
+        the solve), the constant 1, the margins of the steady-state command target
+        ``us - u_min`` and ``u_max - us`` (8: the held target's admissibility, one ``min``), and the QP
+        vectors ``g``, ``lba``, ``uba`` of the held reference in the layout the backend reads them from
+        (:meth:`~mimo_cmp.controllers.mpc.backends.QPBackend.vector_layout`). After the solve, the
+        time update is ``xa_next = T buf[:na + 5]``. The numbers are those of the separate steps
+        (the Kalman update, :meth:`_held_target_ok`, :meth:`AffineVectors.vectors` of the held map),
+        composed once here: the same arithmetic to rounding.
+        """
+        f = self.form
+        na = f.nx + N_U
+        nv = na + 3 * N_U + 1
+        iy, iu, ir, i1 = slice(na, na + 4), slice(na + 4, na + 8), slice(na + 8, na + 12), na + 12
+        # xa+ = IKC xa + K y - K y_op
+        Wx = np.zeros((na, nv))
+        Wx[:, :na] = self._IKC
+        Wx[:, iy] = self.kalman_gain
+        Wx[:, i1] = -self._K_y_op
+        # phi = [xa+, u_prev - u_op, r - y_op] as a map of v
+        P = np.zeros((na + 2 * N_U, nv))
+        P[:na] = Wx
+        P[na:na + 4, iu] = np.eye(N_U)
+        P[na:na + 4, i1] = -f.u_op
+        P[na + 4:, ir] = np.eye(N_U)
+        P[na + 4:, i1] = -f.y_op
+        # the held target's margins (all >= 0: admissible, as MPCFormulation.admissible):
+        # us - u_min, u_max - us with us = Tu_r (r - y_op) + Tu_d d+ + u_op; p_max - r; dp_max -+ D r
+        s = self.settings
+        Wus = self._Tu_r @ P[na + 4:] + self._Tu_d @ Wx[f.nx:]
+        Wus[:, i1] += f.u_op
+        Wr_ = np.zeros((N_U, nv))
+        Wr_[:, ir] = np.eye(N_U)
+        D = f._Dadj
+        Wm = np.vstack([Wus, -Wus, -Wr_, -D @ Wr_, D @ Wr_])
+        Wm[:N_U, i1] -= self.u_min
+        Wm[N_U:2 * N_U, i1] += self.u_max
+        Wm[2 * N_U:3 * N_U, i1] += s.p_max
+        Wm[3 * N_U:, i1] += s.dp_max
+        # the rate-limited box of the command: u_prev - du_max, u_prev + du_max (8 rows, clipped to the valve
+        # range after the product)
+        Wb8 = np.zeros((2 * N_U, nv))
+        Wb8[:N_U, iu] = np.eye(N_U)
+        Wb8[N_U:, iu] = np.eye(N_U)
+        Wb8[:N_U, i1] = -s.du_max
+        Wb8[N_U:, i1] = s.du_max
+        Wup = np.zeros((N_U, nv))  # u_prev itself (to restore it if the compiled tail fails)
+        Wup[:, iu] = np.eye(N_U)
+        rows = [Wx, np.zeros((N_U, nv)), np.eye(1, nv, i1), Wm, Wb8, Wup]
+        self._layout = layout = make_backend(self.backend_name, self.solver_settings).vector_layout(self.qp)
+        if layout is not None:
+            held = self._held
+            Mv = held._M @ P  # [g; lba; uba] = Mv v + cv  (cv: +-inf where a bound is missing)
+            cv = np.where(np.isfinite(held._c), held._c, 0.0)
+            L, c = layout  # the backend's buffer = L [g; lba; uba] + c
+            Wb = L @ Mv
+            Wb[:, i1] += L @ cv + c
+            rows.append(Wb)
+        self._W = np.ascontiguousarray(np.vstack(rows))
+        self._nv, self._na = nv, na
+        self._v_slices = (iy, iu, ir, i1)
+        nm = Wm.shape[0]
+        self._i_margin = slice(na + 5, na + 5 + nm)
+        o = na + 5 + nm
+        self._i_box = slice(o, o + 2 * N_U)
+        self._i_lo, self._i_hi = slice(o, o + N_U), slice(o + N_U, o + 2 * N_U)
+        self._i_uprev = slice(o + 2 * N_U, o + 3 * N_U)
+        self._i_vec = o + 3 * N_U
+        # time update: xa_next = Aa xa+ + Ba u - Ba u_op  on  [xa+, u, 1]
+        T = np.zeros((na, na + 5))
+        T[:, :na] = self._Aa
+        T[:, na:na + 4] = self._Ba
+        T[:, na + 4] = -self._Ba_u_op
+        self._T = np.ascontiguousarray(T)
+        self._exact = bool(make_backend(self.backend_name, self.solver_settings).EXACT)
+        self._post = _compiled_post(na, self.qp.n, self._W.shape[0], self._i_lo.start, self._i_hi.start, f.nU)
+        self._post_prm = np.concatenate([f.u_op, [self.u_min, self.u_max, self.settings.du_max, 0.0]])
+        self._T_cm = np.ascontiguousarray(T.ravel(order="F"))
 
     def set_preview(self, recipe=None, setpoints=None):
         """Give the future set pressures (reference preview over the horizon).
@@ -248,7 +398,7 @@ class MPC(LoopedController):
 
     def _init_member(self, b, y):
         f = self.form
-        m = _Member()
+        m = _Member(self._u_op_tiled, f.N)
         y0, u0 = self._member_start(b, y)
         du = u0 - f.u_op
         # model steady state under u0; the disturbance explains the rest of y0
@@ -262,8 +412,24 @@ class MPC(LoopedController):
             xs = xs2[0]
             d = us[0] - du
             xs = np.linalg.solve(np.eye(f.nx) - f.A, f.B @ (du + d))
-        m.xa = np.concatenate([xs, d])
-        m.u_prev = u0.copy()
+        na = self._na
+        iy, iu, ir, i1 = self._v_slices
+        if self._post is not None:
+            # the compiled tail of the step: its buffers are the member's (z in, product in, v out)
+            from mimo_cmp.codegen import RawCall
+
+            m.raw = RawCall(self._post.library, self._post.function)
+            m.raw.inputs[2][:] = self._T_cm
+            m.raw.inputs[3][:] = self._post_prm
+            m.v, m.buf = m.raw.outputs[0], m.raw.inputs[1]
+        else:
+            m.v, m.buf = np.zeros(self._nv), np.empty(self._W.shape[0])
+        m.v[:] = 0.0
+        m.v[i1] = 1.0
+        m.xa = m.v[:na]  # views: the step writes the estimate and the last command in place
+        m.u_prev = m.v[iu]
+        m.xa[:] = np.concatenate([xs, d])
+        m.u_prev[:] = u0
         m.backend = make_backend(self.backend_name, self.solver_settings)
         return m
 
@@ -300,60 +466,94 @@ class MPC(LoopedController):
 
     def _step_member(self, m, y, r):
         f = self.form
-        nx = f.nx
-        # 1. measurement update
-        xa = self._IKC @ m.xa
-        xa += self.kalman_gain @ y
-        xa -= self._K_y_op
-        x0, d = xa[:nx], xa[nx:]
-        u_prev_dev = m.u_prev - f.u_op
+        na = self._na
+        iy, iu, ir, _ = self._v_slices
+        v, buf = m.v, m.buf
+        v[iy] = y
+        v[ir] = r
+        # 1. measurement update, the held target's margins and the held QP vectors: one product
+        np.dot(self._W, v, out=buf)
+        xa = buf[:na]
         be = m.backend
-        if self._preview is None and getattr(be, "_ready", False) and self._held_target_ok(r, d):
-            # 2.-3. held, admissible reference: the vectors straight from phi
+        if m.attached is be and self._preview is None and self._held_fast_ok(r, buf):
+            # 2.-3. held, admissible reference: the vectors are already where the backend reads them
             clipped = False
-            g, lba, uba = self._held.vectors(np.concatenate([xa, u_prev_dev, self._r_dev]))
-            res = be.solve(g, lba, uba)
+            try:  # solve_attached() without its extra call level (a solver crash becomes "error" all the same)
+                res = be._solve_attached()
+            except Exception as exc:  # noqa: BLE001 - a solver crash must not stop the control loop
+                res = SolveResult(None, "error", 0, 0.0, f"{type(exc).__name__}: {exc}")
         else:
-            # 2. targets over the preview
-            refs = self._references(r)
-            ys, xs, us, clipped = f.targets(refs, d)
-            # a target moved by less than the accuracy band is not an infeasible reference (e.g. 0 psi in a
-            # vented chamber, where the disturbance estimate asks for a command a hair below 0 V)
-            clipped = clipped and float(np.max(np.abs(ys - (refs - f.y_op)))) > CLIP_TOL_KPA
-            theta = f.theta(x0, d, u_prev_dev, ys[1:], us[:-1], xs[-1])
-            # 3. solve
-            res = self._solve(m, theta, x0, d, us)
+            x0, d = xa[:f.nx], xa[f.nx:]
+            u_prev_dev = m.u_prev - f.u_op
+            if self._preview is None and getattr(be, "_ready", False) and self._held_target_ok(r, d):
+                clipped = False
+                g, lba, uba = self._held.vectors(np.concatenate([xa, u_prev_dev, r - f.y_op]))
+                res = be.solve(g, lba, uba)
+            else:
+                # 2. targets over the preview
+                refs = self._references(r)
+                ys, xs, us, clipped = f.targets(refs, d)
+                # a target moved by less than the accuracy band is not an infeasible reference (e.g. 0 psi in a
+                # vented chamber, where the disturbance estimate asks for a command a hair below 0 V)
+                clipped = clipped and float(np.max(np.abs(ys - (refs - f.y_op)))) > CLIP_TOL_KPA
+                theta = f.theta(x0, d, u_prev_dev, ys[1:], us[:-1], xs[-1])
+                # 3. solve
+                res = self._solve(m, theta, x0, d, us)
+            if (m.attached is not be and self._layout is not None and getattr(be, "_ready", False)
+                    and type(be).attach is not QPBackend.attach):
+                be.attach(buf[self._i_vec:])  # from the next step on, the backend reads the product's rows
+                m.attached = be
         status = res.status
         z = res.z
-        plan = None
+        raw = m.raw
+        if raw is not None and status in USABLE and z is not None and z.shape[0] == self.qp.n:
+            # 4.-5. the compiled tail: clipped command, time update, slack and checks in one call
+            raw.inputs[0][:] = z
+            raw()
+            aux = raw.outputs[1]
+            # the sum of z finite (a NaN or inf anywhere is garbage); an inexact solver's plan inside the limits
+            if math.isfinite(aux[5]) and (self._exact or aux[10] <= _CHECK_TOL):
+                m.keep(z)
+                m.plan_age = 0
+                if status == "ok" and clipped:
+                    status = "reference_infeasible"
+                self.counters[status] += 1
+                return MemberStep(aux[:N_U], status, False, res.iterations, res.solve_time, float(aux[4]), clipped,
+                                  aux[6:] > 0.5)
+            m.xa[:] = buf[:na]  # the call wrote garbage over the estimate and the last command:
+            m.u_prev[:] = buf[self._i_uprev]  # back to this step's (kept in the product)
+            status, z = "invalid_solution", None
+        u0 = None
         if status in USABLE and z is not None:
-            plan = self._valid_plan(z, m.u_prev)
-            if plan is None:
+            u0 = self._valid_first_move(z, m.u_prev)
+            if u0 is None:
                 status, z = "invalid_solution", None
-        if plan is not None:
-            du = self.settings.du_max
-            u = np.minimum(np.maximum(plan[0], m.u_prev - du), m.u_prev + du)
-            u = np.minimum(np.maximum(u, self.u_min), self.u_max)
-            m.plan, m.plan_age = plan, 0
-            slack = float(z[-N_SLACK:].max())
+        slot = buf[na:na + N_U]  # the applied command goes here (the time update reads it)
+        if u0 is not None:
+            # the command inside the rate limit around u_prev (rows of the product) and the valve range
+            box = buf[self._i_box]
+            np.minimum(np.maximum(box, self.u_min, out=box), self.u_max, out=box)
+            np.minimum(np.maximum(u0, buf[self._i_lo], out=slot), buf[self._i_hi], out=slot)
+            m.keep(z)
+            m.plan_age = 0
+            slack = float(_MAX(z[-N_SLACK:]))
             fallback = False
             if status == "ok" and clipped:
                 status = "reference_infeasible"
-            elif status == "inaccurate":
-                status = "inaccurate"
         else:
             fallback = True
             slack = np.nan
-            u = self._fallback(m)
+            slot[:] = self._fallback(m)
             self.counters["fallback"] += 1
         self.counters[status] += 1
         # 5. time update with the command applied
-        xn = self._Aa @ xa
-        xn += self._Ba @ u
-        xn -= self._Ba_u_op
-        m.xa = xn
-        m.u_prev = u
-        return MemberStep(u, status, fallback, res.iterations, res.solve_time, slack, clipped)
+        np.dot(self._T, buf[:na + 5], out=m.xa)
+        m.u_prev[:] = slot
+        return MemberStep(slot, status, fallback, res.iterations, res.solve_time, slack, clipped)
+
+    def _held_fast_ok(self, r, buf):
+        """:meth:`_held_target_ok` from the margins the step's product computed (one ``min``)."""
+        return _MIN(buf[self._i_margin]) >= -1e-9
 
     def _solve(self, m, theta, x0, d, us):
         """One warm-started QP solve for member ``m`` (the backend is set up on the first call)."""
@@ -379,17 +579,36 @@ class MPC(LoopedController):
         parts.append(np.zeros(N_SLACK))
         return np.concatenate(parts)
 
+    def _valid_first_move(self, z, u_prev):
+        """The first command (4,) V of a valid solution ``z``, or ``None`` (see :meth:`_valid_plan`).
+
+        For an :attr:`~mimo_cmp.controllers.mpc.backends.QPBackend.EXACT` backend only finiteness
+        is checked (one reduction), and the plan is made only if a fallback needs it.
+        """
+        if self._exact:
+            if not math.isfinite(_SUM(z)):
+                return None
+            return z[:N_U] + self.form.u_op
+        plan = self._valid_plan(z, u_prev)
+        return None if plan is None else plan[0]
+
     def _valid_plan(self, z, u_prev):
         """The plan ``(N, 4)`` V of a solution ``z``, or ``None`` if it is not finite or breaks a hard limit.
 
         Limits checked to :data:`_CHECK_TOL`: ``u_min <= u <= u_max`` and
-        ``|u_j - u_{j-1}| <= du_max`` (``u_{-1} = u_prev``).
+        ``|u_j - u_{j-1}| <= du_max`` (``u_{-1} = u_prev``); for a backend declared
+        :attr:`~mimo_cmp.controllers.mpc.backends.QPBackend.EXACT` (an active-set method, whose
+        solution meets the limits to its own 1e-6) only finiteness.
         """
         f = self.form
-        if not np.isfinite(z).all():
+        if not math.isfinite(_SUM(z)):  # a NaN or inf anywhere (or an overflow: also garbage)
             return None
         nU = f.nU
         U = z[:nU] + self._u_op_tiled  # (4N,) absolute, flat
+        if self._exact:
+            # an active-set solver's solution meets every limit to its own tolerance (1e-6, far inside the
+            # check's): nothing more to check than that it is finite
+            return U.reshape(f.N, N_U)
         if not (U.min() >= self.u_min - _CHECK_TOL and U.max() <= self.u_max + _CHECK_TOL):
             return None
         d = self._du_buf

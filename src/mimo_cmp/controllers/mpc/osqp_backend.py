@@ -146,6 +146,7 @@ class OSQPBackend(QPBackend):
         solver.setup(P=P, q=g, A=A, l=self._l, u=self._u, **settings)
         self._solver = solver
         self._form = form
+        self._q0 = np.asarray(g)
         self._rho = float(settings["rho"])
         self._reset_rho = bool(settings["adaptive_rho"])
         self._ext = solver._solver  # the compiled solver: update_data_vec, warm_start, solve, info, solution
@@ -201,12 +202,45 @@ class OSQPBackend(QPBackend):
             Ax = self._A_full[self._A_idx]
         self._pending = (Px, Ax)
 
+    def vector_layout(self, form):
+        """``[q (n) | l (nb + m) | u (nb + m)]``: the simple bounds as the first ``nb`` rows (constant), ``±1e30``
+        for a missing bound (:meth:`~mimo_cmp.controllers.mpc.backends.QPBackend.vector_layout`)."""
+        if getattr(form, "time_varying", False):
+            return None
+        n, m = form.n, form.m
+        bounded = np.flatnonzero(np.isfinite(form.lbx) | np.isfinite(form.ubx))
+        nb = bounded.size
+        L = np.zeros((n + 2 * (nb + m), n + 2 * m))
+        c = np.zeros(L.shape[0])
+        L[np.arange(n), np.arange(n)] = 1.0
+        c[n:n + nb] = np.maximum(form.lbx[bounded], -_INF)
+        c[n + nb + m:n + 2 * nb + m] = np.minimum(form.ubx[bounded], _INF)
+        for o, col, name, sign in ((n + nb, n, "lba0", -1), (n + 2 * nb + m, n + m, "uba0", +1)):
+            fin = np.isfinite(np.asarray(getattr(form, name)))
+            L[o + np.flatnonzero(fin), col + np.flatnonzero(fin)] = 1.0
+            c[o + np.flatnonzero(~fin)] = sign * _INF
+        return L, c
+
+    def attach(self, buffer):
+        n, nb, m = self._q0.size, self._nb, self._l.size - self._nb
+        self._q_v = buffer[:n]
+        self._l = buffer[n:n + nb + m]
+        self._u = buffer[n + nb + m:n + 2 * (nb + m)]
+
+    def _solve_attached(self):
+        t0 = time.perf_counter()
+        nb = self._nb
+        return self._solve_core(self._q_v, self._l[nb:], self._u[nb:], t0)
+
     def _solve(self, g, lba, uba):
         t0 = time.perf_counter()
-        ext = self._ext
         nb = self._nb
         np.maximum(lba, -_INF, out=self._l[nb:])
         np.minimum(uba, _INF, out=self._u[nb:])
+        return self._solve_core(g, lba, uba, t0)
+
+    def _solve_core(self, g, lba, uba, t0):
+        ext = self._ext
         how = "previous"
         if self._tv:
             if self._pending is not None:
