@@ -39,9 +39,11 @@ Switching (bumpless, integrators consistent)
     * LQI: the design's operating point is the design head's equilibrium at ``r`` (``p = r``,
       ``u = r / K``); the state estimate is carried over in absolute terms (re-expressed about the new
       operating point) and the integrators are re-scaled so that their command ``Kz z`` is unchanged;
-    * decouplers: the loop integrators (kPa of demand) and the precompensator's states are kept (the
-      same quantities in every design); the loop gains are the fixed design's (tuned once, behind the
-      nominal decoupler: the decoupled loops have unit steady-state gain at every grid point).
+    * decouplers: the loop integrators (kPa of demand) are kept; the precompensator's states keep their
+      distance from the steady state of the integrators' demand (each design has its own steady state:
+      its walls deflect differently), so a switch at steady state changes no command (every design's
+      steady-state gain is the same ``1/K``); the loop gains are the fixed design's (tuned once, behind
+      the nominal decoupler: the decoupled loops have unit steady-state gain at every grid point).
 
     At the first step of a run the design for its set point is installed and then the bumpless
     ``reset(y0, u0)`` of the fixed design applies.
@@ -389,8 +391,15 @@ class ScheduledDecoupler(_Scheduled):
         return DynamicDecoupler(**self._dd_hyperparameters())
 
     def _switch(self, c, pre, first):
-        # the integrators (kPa of demand) and the decoupler states (copies of the head's states) carry over
+        old = c.pre
         c._set_structure(np.eye(N_ZONES), pre)
+        if first or c._X is None or old is None:
+            return
+        # the integrators (kPa of demand) carry over; the decoupler states keep their distance from the
+        # steady state of the demand the integrators hold (the designs' steady states differ: their walls
+        # deflect differently), so at steady state the switch changes nothing (u = M v, M the same 1/K)
+        v = c._integ
+        c._X = c._X + pre.steady_state(v) - old.steady_state(v)
 
     def hyperparameters(self) -> dict:
         return {"head": self.head, "grid_psi": list(self.grid_psi), **self._dd_hyperparameters()}

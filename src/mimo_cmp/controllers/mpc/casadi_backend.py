@@ -59,36 +59,46 @@ QPOASES_BANNER = (
 
 @contextlib.contextmanager
 def _without_banner(banner=QPOASES_BANNER):
-    """Capture the C-level standard output (file descriptor 1) around a solver's creation; drop the banner.
+    """Capture standard output (Python's and file descriptor 1) around a solver's creation; drop the banner.
 
-    Only the creation is wrapped: solver errors raise exceptions (untouched), standard error is
+    Only the creation and the first call (where qpOASES builds its solver object) are wrapped: solver errors raise exceptions (untouched), standard error is
     not redirected, and every captured line that is not a line of ``banner`` (nor blank) is written
-    back to standard output. Where file descriptor 1 cannot be duplicated (no real stdout), nothing
-    is redirected.
+    back to standard output. Where file descriptor 1 cannot be duplicated (no real stdout), only
+    Python's ``sys.stdout`` is captured.
     """
     import ctypes
+    import io
 
+    # CasADi's Python interface sends its own output (qpOASES prints through it) to ``sys.stdout``;
+    # anything printed by C directly goes to file descriptor 1: both are captured
+    py_out, captured = sys.stdout, io.StringIO()
     try:
-        sys.stdout.flush()
+        py_out.flush()
         saved = os.dup(1)
     except (OSError, ValueError, AttributeError):
-        yield
-        return
+        saved = None
     libc = ctypes.CDLL(None)
     with tempfile.TemporaryFile(mode="w+b") as tmp:
-        os.dup2(tmp.fileno(), 1)
+        if saved is not None:
+            os.dup2(tmp.fileno(), 1)
+        sys.stdout = captured
         try:
             yield
         finally:
-            libc.fflush(None)  # the C library buffers printf when stdout is not a terminal
-            os.dup2(saved, 1)
-            os.close(saved)
-            tmp.seek(0)
-            text = tmp.read().decode(errors="replace")
+            sys.stdout = py_out
+            if saved is not None:
+                libc.fflush(None)  # the C library buffers printf when stdout is not a terminal
+                os.dup2(saved, 1)
+                os.close(saved)
+                tmp.seek(0)
+                text = tmp.read().decode(errors="replace")
+            else:
+                text = ""
+    text = captured.getvalue() + "\n" + text
     keep = [ln for ln in text.splitlines() if ln.strip() and ln.strip() not in banner]
     if keep:
-        sys.stdout.write("\n".join(keep) + "\n")
-        sys.stdout.flush()
+        py_out.write("\n".join(keep) + "\n")
+        py_out.flush()
 
 
 def available_plugins():
@@ -169,6 +179,7 @@ class CasadiQPBackend(QPBackend):
         self._x0 = None
         self._lam_x0 = None
         self._lam_a0 = None
+        self._first = True
 
     def set_matrices(self, H=None, A=None):
         """New ``H``, ``A`` values for the next solve (``casadi.conic`` takes them with every call)."""
@@ -184,7 +195,12 @@ class CasadiQPBackend(QPBackend):
         args = {"h": self._H, "a": self._A, "g": g, "lba": lba, "uba": uba, "lbx": self._lbx, "ubx": self._ubx}
         if self._x0 is not None:
             args.update(x0=self._x0, lam_x0=self._lam_x0, lam_a0=self._lam_a0)
-        sol = self._solver(**args)
+        if self._first:  # qpOASES creates its solver object (and prints its banner) at the first call
+            with _without_banner():
+                sol = self._solver(**args)
+            self._first = False
+        else:
+            sol = self._solver(**args)
         dt = time.perf_counter() - t0
         stats = self._solver.stats()
         ok = bool(stats.get("success", False))

@@ -574,7 +574,9 @@ class LTVMPC(LoopedController):
     disturbance_filter : float in (0, 1]
         Weight of the newest sample in the output-disturbance filter ``d``.
     n_substeps : int
-        RK4 steps per sample in the prediction.
+        RK4 steps per sample in the prediction (default 2: the simulator's integrator, 2 x 5 ms; one
+        step of 10 ms is off by up to 0.04 in an entry of the discrete ``A`` against the exact
+        zero-order hold, two by 0.003).
     smooth_flow : float or None, cm^3/s
         Smoothing width of the flow limit in the prediction (``None``: exact clip).
     compile : bool
@@ -591,7 +593,7 @@ class LTVMPC(LoopedController):
     name = "mpc_ltv"
 
     def __init__(self, *, head=None, backend="daqp", solver_settings=None, qp_form=None, linearization="current",
-                 relinearize_tol=1e-3, disturbance_filter=0.2, n_substeps=1, smooth_flow=DEFAULT_SMOOTH_FLOW,
+                 relinearize_tol=1e-3, disturbance_filter=0.2, n_substeps=2, smooth_flow=DEFAULT_SMOOTH_FLOW,
                  compile=True, safe_command="hold", dt=0.01, u_min=0.0, u_max=10.0, **settings):
         super().__init__(dt=dt, u_min=u_min, u_max=u_max)
         from mimo_cmp.controllers.mpc.controller import make_backend
