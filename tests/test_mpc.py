@@ -495,3 +495,54 @@ def test_target_projection_is_the_closest_admissible_steady_state(lin_model):
         np.testing.assert_allclose(y, v.value, atol=1e-5)
         n_clipped += not np.allclose(y, r)
     assert n_clipped > 30  # the cases exercise the limits
+
+
+# --- less overhead around the QP (issue 12, part 5): the same numbers, fewer operations -----------------
+def _replay(ctrl, ys, rs):
+    ctrl.reset(y0=np.zeros(4), u0=np.zeros(4))
+    return np.array([ctrl.step(y, r) for y, r in zip(ys, rs)])
+
+
+@pytest.mark.parametrize("backend", ["daqp", "osqp"])
+def test_fused_step_gives_the_commands_of_the_separate_steps(backend, default_plant, lin_model):
+    """The fast step (one product for the estimator, targets and the backend's vectors; DAQP on its
+    least-distance form; the compiled tail) replays a closed-loop run of the plain step (the Kalman update,
+    the held map's vectors, the QP form DAQP gets as a QP, the NumPy tail) to round-off."""
+    sc = bench.speed_scenario(1.5, seed=0)
+    res = simulate(default_plant, MPC(backend=backend, dp_max=bench.DP_MAX_KPA).design(lin_model), sc)
+    fast = MPC(backend=backend, dp_max=bench.DP_MAX_KPA).design(lin_model)
+    plain = MPC(backend=backend, dp_max=bench.DP_MAX_KPA,
+                solver_settings={"ldp": False} if backend == "daqp" else None).design(lin_model)
+    plain._layout, plain._post = None, None  # no in-place vectors: the vectors of the held map, the NumPy tail
+    u_fast, u_plain = _replay(fast, res.y, res.r), _replay(plain, res.y, res.r)
+    np.testing.assert_array_equal(u_fast, res.u)  # the replay is the run (determinism)
+    assert np.max(np.abs(u_fast - u_plain)) < 1e-9
+    assert fast._members[0].attached is fast._members[0].backend  # the fast path was the one taken
+    assert fast.counters["ok"] == sc.n_steps
+
+
+def test_daqp_least_distance_form_is_the_qp(lin_model):
+    """DAQP on the precomputed least-distance form and on the QP: the same solutions on every agreement case."""
+    form = MPCFormulation(lin_model, MPCSettings(horizon=20), dt=0.01, u_min=0.0, u_max=10.0)
+    for name, theta in agreement_cases(form):
+        g, lba, uba = form.vectors(theta)
+        zs = []
+        for ldp in (True, False):
+            be = make_backend("daqp", {"ldp": ldp})
+            be.setup(form, g, lba, uba)
+            res = be.solve(g, lba, uba)
+            assert res.status == "ok", (name, ldp, res.native_status)
+            zs.append(res.z)
+        assert np.max(np.abs(zs[0] - zs[1])) < 1e-8, name
+
+
+def test_numpy_tail_without_a_compiler(monkeypatch, default_plant, lin_model):
+    """MIMO_CMP_NO_COMPILE=1: the tail of the step stays in NumPy (CasADi's VM would be slower), same commands."""
+    monkeypatch.setenv("MIMO_CMP_NO_COMPILE", "1")
+    c = MPC(backend="daqp", dp_max=bench.DP_MAX_KPA).design(lin_model)
+    assert c._post is None
+    monkeypatch.delenv("MIMO_CMP_NO_COMPILE")
+    ref = MPC(backend="daqp", dp_max=bench.DP_MAX_KPA).design(lin_model)
+    sc = bench.speed_scenario(0.5, seed=1)
+    a, b = simulate(default_plant, c, sc), simulate(default_plant, ref, sc)
+    assert np.max(np.abs(a.u - b.u)) < 1e-9

@@ -1,7 +1,9 @@
 """The MPC benchmarks: per-step solve time of every backend, OSQP's cost breakdown, agreement, limits.
 
 The numbers of the ``mpc_benchmark`` study (``docs/mpc.md``): :func:`speed_table` (every
-backend at every horizon, one closed-loop run each, solver time and whole step time),
+backend at every horizon, one closed-loop run each, solver time and whole step time, the step
+over the solve and over the DAQP linear MPC's step in the same run; ``ltv:BACKEND`` rows are the
+re-linearised MPC, :class:`~mimo_cmp.controllers.mpc.ltv.LTVMPC`),
 :func:`osqp_cost_table`, :func:`agreement_table` (first moves of every backend against
 DAQP's on the same QPs), :func:`dp_table` (the wall differential limit) and
 :func:`offset_free_table`. Timings are machine dependent and reported, never asserted.
@@ -27,7 +29,8 @@ DP_PROFILE_PSI = (1.0, 1.4, 1.8, 1.8)
 #: Default wall limit of the scenario, kPa (0.5 psi).
 DP_MAX_KPA = psi_to_kpa(0.5)
 HORIZONS = (10, 20, 50)
-BACKENDS = ("osqp", "daqp", "cvxpy:osqp", "cvxpy:clarabel", "casadi:qpoases", "casadi:osqp", "casadi:daqp", "do-mpc", "nmpc")
+BACKENDS = ("osqp", "daqp", "cvxpy:osqp", "cvxpy:clarabel", "casadi:qpoases", "casadi:osqp", "casadi:daqp", "ltv:daqp",
+            "ltv:osqp", "do-mpc", "nmpc")
 
 
 def design_model_linearised(plant: Plant):
@@ -139,6 +142,12 @@ def speed_table(plant, *, horizons=HORIZONS, backends=BACKENDS, duration=4.0, nm
                     from mimo_cmp.controllers.mpc.nmpc import NMPC
 
                     ctrl = NMPC(head=plant.head, horizon=N, dp_max=DP_MAX_KPA).design()
+                elif be.startswith("ltv:"):  # the re-linearised MPC on the same head
+                    from mimo_cmp.controllers.mpc.ltv import LTVMPC
+
+                    name, form, st = parse_backend_spec(be[4:])
+                    ctrl = LTVMPC(head=plant.head, backend=name, qp_form=form, solver_settings=st, horizon=N,
+                                  dp_max=DP_MAX_KPA).design()
                 elif be == "do-mpc":
                     import do_mpc  # noqa: F401  (optional)
 
@@ -178,6 +187,11 @@ def speed_table(plant, *, horizons=HORIZONS, backends=BACKENDS, duration=4.0, nm
     df = pd.DataFrame(rows)
     ref = df[df.backend == "osqp"].set_index("N")["solve_median_us"] if (df.backend == "osqp").any() else {}
     df["ratio_to_osqp"] = [r.solve_median_us / ref.get(r.N, np.nan) for r in df.itertuples()]
+    # the whole step against the solver's own call, and against the DAQP linear MPC's step in the same run
+    # (the machine's load scales both: the ratios are what a loaded machine can still compare)
+    df["step_over_solve"] = df["step_median_us"] / df["solve_median_us"]
+    dref = df[df.backend == "daqp"].set_index("N")["step_median_us"] if (df.backend == "daqp").any() else {}
+    df["step_ratio_to_daqp"] = [r.step_median_us / dref.get(r.N, np.nan) for r in df.itertuples()]
     df["p99_under_10ms"] = df["solve_p99_us"] < 1e4
     return df, settings
 
