@@ -187,7 +187,9 @@ def test_factories_accept_a_linear_model(name, default_plant):
     """Given a bare LinearModel, model-based controllers are designed on it (paper gains for the loops)."""
     from mimo_cmp.plants.linear import paper_model
 
-    if name in ("pi_tuned", "nmpc"):  # both need a head to simulate or predict with
+    from mimo_cmp.registry import NEEDS_HEAD
+
+    if name in NEEDS_HEAD:  # they need a head to simulate, predict with or linearise
         with pytest.raises(TypeError, match="head"):
             make(name, paper_model())
         return

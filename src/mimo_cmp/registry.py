@@ -77,7 +77,8 @@ from mimo_cmp.plants.linear import LinearModel, linearize
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.units import psi_to_kpa
 
-__all__ = ["REGISTRY", "DESIGN_P_OP_PSI", "MID_P_OP_PSI", "OMEGA_C", "MPC_SETTINGS", "MPC_BACKENDS", "CACHE_SIZE",
+__all__ = ["REGISTRY", "DESIGN_P_OP_PSI", "MID_P_OP_PSI", "OMEGA_C", "MPC_SETTINGS", "MPC_BACKENDS", "MPC_LTV_BACKENDS",
+           "NEEDS_HEAD", "CACHE_SIZE",
            "design_head", "design_model", "design_model_for", "make", "sequential_gains", "supports_overrides",
            "clear_cache", "midpoint_decouplers"]
 
@@ -315,6 +316,11 @@ DESIGN_OP_PSI.update({"pi_paper_t2": None, "pi_paper_t3": None, "pi_tuned": None
                       **{name: None for name in MPC_LTV_BACKENDS},
                       "lqi_scheduled": None, "dynamic_ideal_scheduled": None,
                       "dynamic_ideal_mid": MID_P_OP_PSI})
+
+
+#: registered controllers whose factory needs a head (a Plant: to tune by simulation, to predict with, or to
+#: linearise every step or over a grid); given a bare LinearModel they raise ``TypeError``
+NEEDS_HEAD = frozenset({"pi_tuned", "nmpc", *MPC_LTV_BACKENDS, "lqi_scheduled", "dynamic_ideal_scheduled"})
 
 
 def design_model_for(name, plant_or_model):

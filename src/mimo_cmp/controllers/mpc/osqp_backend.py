@@ -133,6 +133,10 @@ class OSQPBackend(QPBackend):
             A, self._A_idx = _pattern_csc(self._A_full, pat)
             P, self._P_idx = _pattern_csc(form.H, np.triu(form.H_pattern))
             self._pending = None
+            pos_ = np.full(n, -1)
+            pos_[bounded] = np.arange(nb)
+            self._tv_slack = np.flatnonzero((form.lbx == 0) & ~np.isfinite(form.ubx) & (np.asarray(form.g0) > 0))
+            self._tv_slack_rows = pos_[self._tv_slack]
         else:
             ident = sp.csc_matrix((np.ones(nb), (np.arange(nb), bounded)), shape=(nb, n))
             A = sp.vstack([ident, sp.csc_matrix(form.Acon)], format="csc")
@@ -247,9 +251,16 @@ class OSQPBackend(QPBackend):
                 Px, Ax = self._pending
                 ext.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
                 self._pending = None
-            # the nominal plan and its states (they satisfy the model rows exactly), the duals shifted
+            # the nominal plan and its states (they satisfy the model rows exactly), the duals shifted; before
+            # a first solution, the duals of a plan that meets every limit: only the slacks' bounds s >= 0
+            # active, with multiplier -g_s (the exact penalty) - then a plan that is already optimal (a held
+            # equilibrium) is a fixed point of the ADMM iteration and comes back exactly
             sol = ext.solution
-            y = sol.y[self._shift[1]] if (self._can_shift and self._shift is not None) else np.zeros(self._l.size)
+            if self._can_shift and self._shift is not None:
+                y = sol.y[self._shift[1]]
+            else:
+                y = np.zeros(self._l.size)
+                y[self._tv_slack_rows] = -g[self._tv_slack]
             ext.warm_start(np.array(self._form.primal_guess, dtype=float), y)
             how = "nominal"
         elif self._lq and self._candidate(g, lba, uba):
