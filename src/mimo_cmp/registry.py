@@ -27,9 +27,14 @@ Names: ``pi_paper_t2``, ``pi_paper_t3`` (the paper's gains, presets),
 ``static_decoupler``, ``static_decoupler_wc``, ``dynamic_ideal``,
 ``dynamic_simplified``, ``dynamic_inverted``, ``dynamic_ideal_mid`` (the
 ideal decoupler designed at :data:`MID_P_OP_PSI`, the midpoint of the
-profile step, instead of the uniform 1.5 psi), ``svd``, ``lqi``, and the
-model predictive controllers ``mpc_osqp``, ``mpc_daqp``, ``mpc_cvxpy``,
-``mpc_casadi`` and ``nmpc`` (below). Every
+profile step, instead of the uniform 1.5 psi), ``svd``, ``lqi``, the
+gain-scheduled ``lqi_scheduled`` and ``dynamic_ideal_scheduled``
+(:mod:`mimo_cmp.controllers.scheduled`: designed on the design head linearised
+over a grid of operating points, interpolated at each run's set point; the
+decoupler keeps ``dynamic_ideal``'s tuned loop gains), and the model
+predictive controllers ``mpc_osqp``, ``mpc_daqp``, ``mpc_cvxpy``,
+``mpc_casadi``, the re-linearised ``mpc_ltv_daqp``, ``mpc_ltv_osqp`` and
+``nmpc`` (below). Every
 dynamic decoupler is realisable on the head's linearisations (their zeros
 are all inside the unit circle), so all are registered;
 :func:`~mimo_cmp.controllers.decoupling.dynamic_precompensator` raises
@@ -54,6 +59,11 @@ command, ``r_du = 0.5 /V^2`` on moves, rate limit 1 V per sample, soft limits
 (:data:`~mimo_cmp.controllers.mpc.DEFAULT_DP_MAX_KPA`). A set pressure above
 ``p_max`` or a profile with more than 0.5 psi between neighbours is not
 tracked: the MPCs go to the closest admissible pressures (by design).
+
+``mpc_ltv_daqp`` and ``mpc_ltv_osqp`` (:class:`~mimo_cmp.controllers.mpc.ltv.LTVMPC`) are the
+same linear MPC (weights, limits, N = 10) re-linearised every step: the design head's nonlinear
+prediction of the shifted previous plan, its Jacobians at the current estimate, one QP of the same
+structure (condensed for DAQP, sparse for OSQP). They need a head, as ``nmpc`` does.
 
 ``nmpc`` (:class:`~mimo_cmp.controllers.mpc.nmpc.NMPC`) predicts with the
 design head's nonlinear equations (smooth flow limit), with the same weights

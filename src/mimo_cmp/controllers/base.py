@@ -405,6 +405,7 @@ class LoopedController(Controller):
         if not self._started or not self._designed():
             # no reset() since the controller was built or designed: start from this measurement
             self.reset()
+            self._started = True  # (also for a subclass whose reset() does not call this one's)
         single = y.ndim == 1
         B = 1 if single else y.shape[0]
         if not self._members:

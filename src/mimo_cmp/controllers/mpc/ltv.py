@@ -286,6 +286,7 @@ class LTVCondensed:
         ap[r1:r2, :nU] |= np.kron(np.tril(np.ones((N, N))), np.ones((N_WALL, N_U))).astype(bool)
         ap[r2:m, :nU] |= np.kron(np.tril(np.ones((N, N))), np.ones((N_WALL, N_U))).astype(bool)
         self.A_pattern = ap
+        self.varying_rows = slice(r0, m)  # the output rows change (the sensitivities), the rate rows do not
         hp = np.zeros((n, n), bool)
         hp[:nU, :nU] = True
         hp[nU:, nU:] = np.eye(N_SLACK, dtype=bool)
@@ -453,6 +454,7 @@ class LTVSparse:
         Ac[r3:m, iS + N_U + N_WALL:] = np.tile(np.eye(N_WALL), (N, 1))
         self.Acon = Ac
         self.A_pattern = pat | (Ac != 0)
+        self.varying_rows = self.rows["model"]  # only the model rows change (A_j, B_j)
         self.lba = np.full(m, -np.inf)
         self.uba = np.full(m, np.inf)
         self.lba[r0:r1] = -s.du_max

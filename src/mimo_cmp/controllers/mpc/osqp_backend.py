@@ -202,7 +202,8 @@ class OSQPBackend(QPBackend):
             Px = H[self._P_idx]
         Ax = None
         if A is not None:
-            self._A_full[self._nb:] = A
+            rows = getattr(self._form, "varying_rows", slice(None))  # the rows whose values can change
+            self._A_full[self._nb:][rows] = A[rows]
             Ax = self._A_full[self._A_idx]
         self._pending = (Px, Ax)
 
