@@ -519,7 +519,7 @@ class MPC(LoopedController):
                     status = "reference_infeasible"
                 self.counters[status] += 1
                 return MemberStep(aux[:N_U], status, False, res.iterations, res.solve_time, float(aux[4]), clipped,
-                                  aux[6:] > 0.5)
+                                  aux[6:6 + N_U] > 0.5)
             m.xa[:] = buf[:na]  # the call wrote garbage over the estimate and the last command:
             m.u_prev[:] = buf[self._i_uprev]  # back to this step's (kept in the product)
             status, z = "invalid_solution", None
