@@ -27,9 +27,14 @@ Names: ``pi_paper_t2``, ``pi_paper_t3`` (the paper's gains, presets),
 ``static_decoupler``, ``static_decoupler_wc``, ``dynamic_ideal``,
 ``dynamic_simplified``, ``dynamic_inverted``, ``dynamic_ideal_mid`` (the
 ideal decoupler designed at :data:`MID_P_OP_PSI`, the midpoint of the
-profile step, instead of the uniform 1.5 psi), ``svd``, ``lqi``, and the
-model predictive controllers ``mpc_osqp``, ``mpc_daqp``, ``mpc_cvxpy``,
-``mpc_casadi`` and ``nmpc`` (below). Every
+profile step, instead of the uniform 1.5 psi), ``svd``, ``lqi``, the
+gain-scheduled ``lqi_scheduled`` and ``dynamic_ideal_scheduled``
+(:mod:`mimo_cmp.controllers.scheduled`: designed on the design head linearised
+over a grid of operating points, interpolated at each run's set point; the
+decoupler keeps ``dynamic_ideal``'s tuned loop gains), and the model
+predictive controllers ``mpc_osqp``, ``mpc_daqp``, ``mpc_cvxpy``,
+``mpc_casadi``, the re-linearised ``mpc_ltv_daqp``, ``mpc_ltv_osqp`` and
+``nmpc`` (below). Every
 dynamic decoupler is realisable on the head's linearisations (their zeros
 are all inside the unit circle), so all are registered;
 :func:`~mimo_cmp.controllers.decoupling.dynamic_precompensator` raises
@@ -54,6 +59,11 @@ command, ``r_du = 0.5 /V^2`` on moves, rate limit 1 V per sample, soft limits
 (:data:`~mimo_cmp.controllers.mpc.DEFAULT_DP_MAX_KPA`). A set pressure above
 ``p_max`` or a profile with more than 0.5 psi between neighbours is not
 tracked: the MPCs go to the closest admissible pressures (by design).
+
+``mpc_ltv_daqp`` and ``mpc_ltv_osqp`` (:class:`~mimo_cmp.controllers.mpc.ltv.LTVMPC`) are the
+same linear MPC (weights, limits, N = 10) re-linearised every step: the design head's nonlinear
+prediction of the shifted previous plan, its Jacobians at the current estimate, one QP of the same
+structure (condensed for DAQP, sparse for OSQP). They need a head, as ``nmpc`` does.
 
 Supervised variants
 -------------------
@@ -98,7 +108,9 @@ __all__ = [
     "DESIGN_P_OP_PSI",
     "MID_P_OP_PSI",
     "MPC_BACKENDS",
+    "MPC_LTV_BACKENDS",
     "MPC_SETTINGS",
+    "NEEDS_HEAD",
     "NMPC_NAMES",
     "OMEGA_C",
     "REGISTRY",
@@ -135,6 +147,9 @@ MPC_SETTINGS = {k: getattr(MPCSettings(), k) for k in ("horizon", "q_y", "r_u", 
 RTI_HORIZON = 20
 #: Registered linear MPC name -> QP backend of :class:`~mimo_cmp.controllers.mpc.MPC`.
 MPC_BACKENDS = {"mpc_osqp": "osqp", "mpc_daqp": "daqp", "mpc_cvxpy": "cvxpy:clarabel", "mpc_casadi": "casadi:qpoases"}
+
+#: Registered re-linearised (LTV) MPC name -> QP backend of :class:`~mimo_cmp.controllers.mpc.ltv.LTVMPC`.
+MPC_LTV_BACKENDS = {"mpc_ltv_daqp": "daqp", "mpc_ltv_osqp": "osqp"}
 
 #: Most designs kept by the session cache (a design is a few kB to a few MB; tuning one takes seconds).
 CACHE_SIZE = 128
@@ -261,6 +276,29 @@ def _lqi(plant_or_model, dt=0.01):
     return LQI(dt=dt).design(design_model(plant_or_model))
 
 
+def _lqi_scheduled(plant_or_model, dt=0.01):
+    from mimo_cmp.controllers.scheduled import ScheduledLQI
+
+    if not isinstance(plant_or_model, Plant):
+        raise TypeError("lqi_scheduled is designed on the design head's linearisations over a grid: give a Plant "
+                        f"(design head), not a {type(plant_or_model).__name__}")
+    return ScheduledLQI(head=plant_or_model, dt=dt).design()
+
+
+def _dynamic_scheduled(kind):
+    def make_dynamic_scheduled(plant_or_model, dt=0.01):
+        from mimo_cmp.controllers.scheduled import ScheduledDecoupler
+
+        if not isinstance(plant_or_model, Plant):
+            raise TypeError(f"dynamic_{kind}_scheduled is designed on the design head's linearisations over a grid: "
+                            f"give a Plant (design head), not a {type(plant_or_model).__name__}")
+        fixed = _dynamic(kind)(plant_or_model, dt)  # its loop gains: tuned behind the nominal decoupler
+        return ScheduledDecoupler(head=plant_or_model, kind=kind, kp=fixed.kp, ki=fixed.ki, dt=dt).design()
+
+    make_dynamic_scheduled.__name__ = f"make_dynamic_{kind}_scheduled"
+    return make_dynamic_scheduled
+
+
 def _mpc(backend):
     def make_mpc(plant_or_model, dt=0.01, **overrides):
         from mimo_cmp.controllers.mpc import MPC
@@ -278,6 +316,19 @@ def _nmpc(plant_or_model, dt=0.01, **overrides):
         raise TypeError("nmpc predicts with the nonlinear head: give a Plant (design head), "
                         f"not a {type(plant_or_model).__name__}")
     return NMPC(head=plant_or_model, dt=dt, **overrides).design()
+
+
+def _mpc_ltv(backend):
+    def make_mpc_ltv(plant_or_model, dt=0.01, **overrides):
+        from mimo_cmp.controllers.mpc.ltv import LTVMPC
+
+        if not isinstance(plant_or_model, Plant):
+            raise TypeError("the re-linearised MPC linearises the design head every step: give a Plant (design "
+                            f"head), not a {type(plant_or_model).__name__}")
+        return LTVMPC(head=plant_or_model, backend=backend, dt=dt, **{**MPC_SETTINGS, **overrides}).design()
+
+    make_mpc_ltv.__name__ = f"make_mpc_ltv_{backend.replace(':', '_')}"
+    return make_mpc_ltv
 
 
 def _nmpc_rti(plant_or_model, dt=0.01, **overrides):
@@ -317,7 +368,7 @@ def known_names() -> list:
 def supports_overrides(name) -> bool:
     """Whether :func:`make` accepts hyperparameter overrides for ``name`` (the MPC family, supervised variants)."""
     base, supervised = split_supervised(name)
-    return supervised or base in MPC_BACKENDS or base in NMPC_NAMES
+    return supervised or base in MPC_BACKENDS or base in MPC_LTV_BACKENDS or base in NMPC_NAMES
 
 
 #: name -> factory(plant_or_model, dt) -> designed Controller
@@ -333,7 +384,10 @@ REGISTRY = {
     "dynamic_ideal_mid": _dynamic("ideal", MID_P_OP_PSI, "_mid"),
     "svd": _svd,
     "lqi": _lqi,
+    "lqi_scheduled": _lqi_scheduled,
+    "dynamic_ideal_scheduled": _dynamic_scheduled("ideal"),
     **{name: _mpc(backend) for name, backend in MPC_BACKENDS.items()},
+    **{name: _mpc_ltv(backend) for name, backend in MPC_LTV_BACKENDS.items()},
     "nmpc": _nmpc,
     "nmpc_rti": _nmpc_rti,
 }
@@ -343,7 +397,14 @@ REGISTRY = {
 #: (``None``: designed on no linear model: the PIs' gains, the NMPC's head)
 DESIGN_OP_PSI = {name: DESIGN_P_OP_PSI for name in REGISTRY}
 DESIGN_OP_PSI.update({"pi_paper_t2": None, "pi_paper_t3": None, "pi_tuned": None, "nmpc": None, "nmpc_rti": None,
+                      **{name: None for name in MPC_LTV_BACKENDS},
+                      "lqi_scheduled": None, "dynamic_ideal_scheduled": None,
                       "dynamic_ideal_mid": MID_P_OP_PSI})
+
+
+#: registered controllers whose factory needs a head (a Plant: to tune by simulation, to predict with, or to
+#: linearise every step or over a grid); given a bare LinearModel they raise ``TypeError``
+NEEDS_HEAD = frozenset({"pi_tuned", "nmpc", *MPC_LTV_BACKENDS, "lqi_scheduled", "dynamic_ideal_scheduled"})
 
 
 def design_model_for(name, plant_or_model):
@@ -391,10 +452,10 @@ def make(name, plant_or_model, dt=0.01, *, supervised=False, **overrides):
     supervised : bool
         Wrap it in the safety supervisor (as the suffix does); its observer runs ``plant_or_model``.
     **overrides
-        Only for the model predictive controllers (:data:`MPC_BACKENDS` and :data:`NMPC_NAMES`):
-        hyperparameters over :data:`MPC_SETTINGS`, e.g. ``dp_max=`` (kPa); and for supervised
-        variants ``dp_max`` and ``p_max`` (kPa, the interlock's limits). Any other controller
-        given overrides raises ``TypeError``.
+        Only for the model predictive controllers (:data:`MPC_BACKENDS`, :data:`MPC_LTV_BACKENDS`
+        and :data:`NMPC_NAMES`): hyperparameters over :data:`MPC_SETTINGS`, e.g. ``dp_max=`` (kPa);
+        and for supervised variants ``dp_max`` and ``p_max`` (kPa, the interlock's limits). Any other
+        controller given overrides raises ``TypeError``.
 
     Returns
     -------
@@ -410,7 +471,7 @@ def make(name, plant_or_model, dt=0.01, *, supervised=False, **overrides):
         raise KeyError(f"unknown controller {name!r}; registered: {', '.join(REGISTRY)}") from None
     if overrides and not supports_overrides(name):
         raise TypeError(f"{name} takes no hyperparameter overrides (got {sorted(overrides)}); only the MPCs do: "
-                        f"{', '.join([*MPC_BACKENDS, *NMPC_NAMES])}")
+                        f"{', '.join([*MPC_BACKENDS, *MPC_LTV_BACKENDS, *NMPC_NAMES])}")
     ctrl = factory(plant_or_model, dt, **overrides)
     ctrl.name = name
     return ctrl

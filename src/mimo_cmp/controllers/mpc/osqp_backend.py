@@ -51,7 +51,7 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 
-from mimo_cmp.controllers.mpc.backends import QPBackend, SolveResult, _osqp_status
+from mimo_cmp.controllers.mpc.backends import OSQP_SCHEMA, QPBackend, SolveResult, _flag, _osqp_status
 
 #: OSQP's infinity (``osqp.constant("OSQP_INFTY")``)
 _INF = 1e30
@@ -106,6 +106,13 @@ class OSQPBackend(QPBackend):
         "shift_warm_start": True,
         "lq_warm_start": True,
     }
+    SCHEMA = {**OSQP_SCHEMA, "shift_warm_start": _flag, "lq_warm_start": _flag}
+
+    def _check_combination(self):
+        st = self.settings
+        if st["eps_abs"] == 0 and st["eps_rel"] == 0:
+            raise ValueError(f"{self.name}: solver_settings eps_abs and eps_rel are both 0: OSQP could never "
+                             "terminate on its tolerances; give one of them > 0")
 
     def setup(self, form, g, lba, uba, z0=None):
         import osqp
@@ -114,16 +121,36 @@ class OSQPBackend(QPBackend):
         # simple bounds become identity rows (only for variables that have one)
         bounded = np.flatnonzero(np.isfinite(form.lbx) | np.isfinite(form.ubx))
         self._nb = nb = bounded.size
-        ident = sp.csc_matrix((np.ones(nb), (np.arange(nb), bounded)), shape=(nb, n))
-        A = sp.vstack([ident, sp.csc_matrix(form.Acon)], format="csc")
+        self._tv = tv = bool(getattr(form, "time_varying", False))
+        if tv:
+            # the re-linearised MPC: a fixed pattern (explicit zeros kept), values updated every step
+            self._A_full = np.zeros((nb + form.m, n))
+            self._A_full[np.arange(nb), bounded] = 1.0
+            self._A_full[nb:] = form.Acon
+            pat = np.zeros_like(self._A_full, dtype=bool)
+            pat[np.arange(nb), bounded] = True
+            pat[nb:] = form.A_pattern
+            A, self._A_idx = _pattern_csc(self._A_full, pat)
+            P, self._P_idx = _pattern_csc(form.H, np.triu(form.H_pattern))
+            self._pending = None
+            pos_ = np.full(n, -1)
+            pos_[bounded] = np.arange(nb)
+            self._tv_slack = np.flatnonzero((form.lbx == 0) & ~np.isfinite(form.ubx) & (np.asarray(form.g0) > 0))
+            self._tv_slack_rows = pos_[self._tv_slack]
+        else:
+            ident = sp.csc_matrix((np.ones(nb), (np.arange(nb), bounded)), shape=(nb, n))
+            A = sp.vstack([ident, sp.csc_matrix(form.Acon)], format="csc")
+            P = sp.triu(sp.csc_matrix(form.H), format="csc")
         self._l = np.maximum(np.concatenate([form.lbx[bounded], lba]), -_INF)
         self._u = np.minimum(np.concatenate([form.ubx[bounded], uba]), _INF)
         solver = osqp.OSQP()
         settings = dict(self.settings)
         shift = settings.pop("shift_warm_start")
         lq = settings.pop("lq_warm_start")
-        solver.setup(P=sp.triu(sp.csc_matrix(form.H), format="csc"), q=g, A=A, l=self._l, u=self._u, **settings)
+        solver.setup(P=P, q=g, A=A, l=self._l, u=self._u, **settings)
         self._solver = solver
+        self._form = form
+        self._q0 = np.asarray(g)
         self._rho = float(settings["rho"])
         self._reset_rho = bool(settings["adaptive_rho"])
         self._ext = solver._solver  # the compiled solver: update_data_vec, warm_start, solve, info, solution
@@ -133,7 +160,8 @@ class OSQPBackend(QPBackend):
         self._ct_now = self._ct
         pos = np.full(n, -1)  # OSQP row of each variable's bound (-1: none)
         pos[bounded] = np.arange(nb)
-        maps = _WarmStartMaps.of(form) if (lq or shift) else None
+        # the candidate and the re-simulation are maps of constant matrices: not for a time-varying QP
+        maps = _WarmStartMaps.of(form) if (lq or shift) and not tv else None
         self._maps = maps if maps is not None and maps.ok else None
         self._lq = bool(lq) and self._maps is not None
         if self._lq:
@@ -161,14 +189,82 @@ class OSQPBackend(QPBackend):
             y0[slack_rows] = -form.g0[bounded][slack_rows]
             self._ext.warm_start(np.asarray(z0, dtype=float), y0)
 
+    def set_matrices(self, H=None, A=None):
+        """New values of ``H`` and ``A`` (a time-varying form: same pattern), for the next solve.
+
+        ``H`` is passed on only when the form says it changed (``form.H_changed``: the re-linearised MPC's
+        terminal weight changes only with its target); OSQP then refactorises its KKT matrix.
+        """
+        if not self._tv:
+            raise NotImplementedError("osqp: matrices of a constant QP form cannot change (set it up again)")
+        Px = None
+        if H is not None and getattr(self._form, "H_changed", True):
+            Px = H[self._P_idx]
+        Ax = None
+        if A is not None:
+            rows = getattr(self._form, "varying_rows", slice(None))  # the rows whose values can change
+            self._A_full[self._nb:][rows] = A[rows]
+            Ax = self._A_full[self._A_idx]
+        self._pending = (Px, Ax)
+
+    def vector_layout(self, form):
+        """``[q (n) | l (nb + m) | u (nb + m)]``: the simple bounds as the first ``nb`` rows (constant), ``±1e30``
+        for a missing bound (:meth:`~mimo_cmp.controllers.mpc.backends.QPBackend.vector_layout`)."""
+        if getattr(form, "time_varying", False):
+            return None
+        n, m = form.n, form.m
+        bounded = np.flatnonzero(np.isfinite(form.lbx) | np.isfinite(form.ubx))
+        nb = bounded.size
+        L = np.zeros((n + 2 * (nb + m), n + 2 * m))
+        c = np.zeros(L.shape[0])
+        L[np.arange(n), np.arange(n)] = 1.0
+        c[n:n + nb] = np.maximum(form.lbx[bounded], -_INF)
+        c[n + nb + m:n + 2 * nb + m] = np.minimum(form.ubx[bounded], _INF)
+        for o, col, name, sign in ((n + nb, n, "lba0", -1), (n + 2 * nb + m, n + m, "uba0", +1)):
+            fin = np.isfinite(np.asarray(getattr(form, name)))
+            L[o + np.flatnonzero(fin), col + np.flatnonzero(fin)] = 1.0
+            c[o + np.flatnonzero(~fin)] = sign * _INF
+        return L, c
+
+    def attach(self, buffer):
+        n, nb, m = self._q0.size, self._nb, self._l.size - self._nb
+        self._q_v = buffer[:n]
+        self._l = buffer[n:n + nb + m]
+        self._u = buffer[n + nb + m:n + 2 * (nb + m)]
+
+    def _solve_attached(self):
+        t0 = time.perf_counter()
+        nb = self._nb
+        return self._solve_core(self._q_v, self._l[nb:], self._u[nb:], t0)
+
     def _solve(self, g, lba, uba):
         t0 = time.perf_counter()
-        ext = self._ext
         nb = self._nb
         np.maximum(lba, -_INF, out=self._l[nb:])
         np.minimum(uba, _INF, out=self._u[nb:])
+        return self._solve_core(g, lba, uba, t0)
+
+    def _solve_core(self, g, lba, uba, t0):
+        ext = self._ext
         how = "previous"
-        if self._lq and self._candidate(g, lba, uba):
+        if self._tv:
+            if self._pending is not None:
+                Px, Ax = self._pending
+                ext.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
+                self._pending = None
+            # the nominal plan and its states (they satisfy the model rows exactly), the duals shifted; before
+            # a first solution, the duals of a plan that meets every limit: only the slacks' bounds s >= 0
+            # active, with multiplier -g_s (the exact penalty) - then a plan that is already optimal (a held
+            # equilibrium) is a fixed point of the ADMM iteration and comes back exactly
+            sol = ext.solution
+            if self._can_shift and self._shift is not None:
+                y = sol.y[self._shift[1]]
+            else:
+                y = np.zeros(self._l.size)
+                y[self._tv_slack_rows] = -g[self._tv_slack]
+            ext.warm_start(np.array(self._form.primal_guess, dtype=float), y)
+            how = "nominal"
+        elif self._lq and self._candidate(g, lba, uba):
             ext.warm_start(self._x, self._y)
             how = "lq"
         elif self._can_shift:
@@ -214,6 +310,21 @@ class OSQPBackend(QPBackend):
         y[self._y_eq_rows] = lam
         y[self._y_slack_rows] = -g[self._y_slack_g]
         return True
+
+
+def _pattern_csc(dense, pattern):
+    """``dense`` as a CSC matrix with exactly the entries of ``pattern`` (zeros kept), and their index.
+
+    Returns
+    -------
+    M : scipy.sparse.csc_matrix
+    idx : (rows, cols) tuple of int arrays
+        ``dense[idx]`` are the values of ``M.data``, in its order (by column, then row).
+    """
+    cols, rows = np.nonzero(pattern.T)  # column-major: by column, then row
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=dense.shape[1]))])
+    M = sp.csc_matrix((dense[rows, cols].astype(float), rows.astype(np.int64), indptr), shape=dense.shape)
+    return M, (rows, cols)
 
 
 class _WarmStartMaps:
