@@ -116,9 +116,13 @@ def test_set_pressures_reached_on_nonlinear_plant(name, built, default_plant):
 
 
 #: found on the head calibrated for issue 11 (its slower supply): the worst-case static decoupler's zone-3
-#: loop settles at 5.85 psi for 9 psi, its integrator frozen outside the integral-separation band (the trap
-#: docs/results.md describes after the valve stick); a controller issue, reported, not hidden
-_SEPARATION_TRAP = {"static_decoupler_wc"}
+#: loop settled at 5.85 psi for 9 psi, its integrator frozen outside the integral-separation band (the trap
+#: docs/results.md describes after the valve stick). Fixed by issue 13's integral hold range
+#: (PrecompensatedPI keeps a frozen integrator within integral_hold_range, so the loop comes back into the
+#: band): measured on the default plant, seed 5, every zone holds 9.000-9.003 psi (error <= 0.0031 psi <
+#: 0.02 psi), overshoot 7.6-11.2 % (< 25 %), the 10 V limit reached. The strict xfail XPASSed, so it is
+#: dropped; the set is kept empty for a controller that is found trapped again.
+_SEPARATION_TRAP = set()
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(

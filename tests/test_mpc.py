@@ -525,7 +525,13 @@ def test_fused_step_gives_the_commands_of_the_separate_steps(backend, default_pl
     np.testing.assert_array_equal(u_fast, res.u)  # the replay is the run (determinism)
     assert np.max(np.abs(u_fast - u_plain)) < 1e-9
     assert fast._members[0].attached is fast._members[0].backend  # the fast path was the one taken
-    assert fast.counters["ok"] == sc.n_steps
+    # every step solved and applied, none fell back: 149 "ok" and 1 "inaccurate" (a usable OSQP status, its
+    # solution within the relaxed tolerance, checked and applied like an "ok" one) on the recalibrated head
+    # (issue 11): OSQP reports "solved inaccurate" on one step, t = 0.28 s, at zone 4's overshoot peak (16.5 kPa read
+    # for the 12.4 kPa set); the fast and the plain step agree there too (the 1e-9 check above)
+    assert fast.counters["fallback"] == 0
+    assert fast.counters["ok"] + fast.counters["inaccurate"] == sc.n_steps
+    assert fast.counters["inaccurate"] <= (1 if backend == "osqp" else 0)
 
 
 def test_daqp_least_distance_form_is_the_qp(lin_model):
@@ -551,5 +557,11 @@ def test_numpy_tail_without_a_compiler(monkeypatch, default_plant, lin_model):
     monkeypatch.delenv("MIMO_CMP_NO_COMPILE")
     ref = MPC(backend="daqp", dp_max=bench.DP_MAX_KPA).design(lin_model)
     sc = bench.speed_scenario(0.5, seed=1)
-    a, b = simulate(default_plant, c, sc), simulate(default_plant, ref, sc)
-    assert np.max(np.abs(a.u - b.u)) < 1e-9
+    b = simulate(default_plant, ref, sc)
+    # compared on the same measurements (the reference run replayed): two closed-loop runs are not a test of
+    # the tails on the recalibrated head (issue 11), whose valve resolution (5 mV dead band: the valve jumps
+    # to the request once it differs by 5 mV) and 16-bit sensor turn a round-off difference into a full step:
+    # measured, the commands differ by 1.8e-15 V at step 17, a reading by one ADC step (0.0016 kPa) at step 18,
+    # the runs by 1.1e-3 V after that; replayed, the tails agree to 5.3e-15 V
+    np.testing.assert_array_equal(_replay(ref, b.y, b.r), b.u)  # the replay is the run
+    assert np.max(np.abs(_replay(c, b.y, b.r) - b.u)) < 1e-9

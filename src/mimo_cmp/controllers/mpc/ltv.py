@@ -34,7 +34,8 @@ Every step, per batch member:
    of the model rows, the terminal block and the vectors change, in a fixed pattern, so
    OSQP refactorises but never re-analyses).
 5. **Terminal cost**: the DARE of the design head linearised at the target steady state
-   (the equilibrium that holds the admissible set pressures, ``p = K u``), cached by the
+   (the equilibrium that holds the admissible set pressures, ``p = K u``, ``K`` the static
+   gain through the chamber leak), cached by the
    target pressures rounded to :data:`TERMINAL_GRID_KPA`.
 6. Checks and fallback as the fixed MPC (shifted previous plan, then hold).
 
@@ -685,7 +686,8 @@ class LTVMPC(LoopedController):
         self._pred = _Prediction(self.head, self.dt, s.horizon, self.n_substeps, self.smooth_flow,
                                  self.linearization, compile_=self.compile)
         hp = self.head
-        self._K = np.asarray(hp.valve_gain, dtype=float)
+        # the static gain of a chamber: the valve feeds the chamber's leak, K / (1 + R leak) (issue 11)
+        self._K = np.asarray(_head.held_pressure(np.ones(N_U), hp), dtype=float)
         self._creep = np.asarray(hp.creep_gain, dtype=float)
         self._wall_max = np.asarray(hp.wall_max, dtype=float)
         self._wall_psat = np.asarray(hp.wall_psat, dtype=float)
@@ -714,14 +716,17 @@ class LTVMPC(LoopedController):
 
     # --- pieces ----------------------------------------------------------------------
     def _equilibrium(self, p):
-        """State of the design head at rest at chamber pressures ``p`` (kPa): :func:`~mimo_cmp.plants.head.steady_state`."""
-        w = self._wall_max * np.tanh((p[:-1] - p[1:]) / self._wall_psat)
-        return np.concatenate([p, p, self._creep * p, w])
+        """State of the design head at rest at chamber pressures ``p`` (kPa): :func:`~mimo_cmp.plants.head.steady_state`.
+
+        The valve pressure feeds the chamber's leak, ``p_valve = p (1 + R leak)``.
+        """
+        return _head.steady_state(p, self.head)[0]
 
     def _target(self, r, d):
         """Admissible output target ``ys`` (4,) kPa, command target ``us`` (4,) V, clipped or not.
 
-        The design head holds ``p`` with ``u = p / K``; with the output disturbance the
+        The design head holds ``p`` with ``u = p / K``, ``K`` the static gain through the leak,
+        ``K_valve / (1 + R leak)``; with the output disturbance the
         measured pressures are ``p + d``. A set pressure that breaks ``p_max``, ``dp_max`` or needs a
         command outside the valve range is replaced by the closest admissible one
         (:func:`~mimo_cmp.controllers.mpc.formulation.closest_admissible_pressures`, the command limits
