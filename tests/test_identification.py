@@ -228,8 +228,15 @@ def test_head_step_time_checks(chamber1_step):
 
 @pytest.mark.slow
 def test_protocol_spreads_stay_below_the_limit(identified):
-    # the protocol on the calibrated head never trips the check (measured 1.22-1.54, paper method)
+    # the protocol on the calibrated head never trips the check (MAX_READING_SPREAD = 1.75).
+    # Measured 1.19, 1.23, 1.20, 1.66 (paper method) on the recalibrated head (issue 11), 1.22-1.54
+    # on the old one. Zone 4's rise is the recalibrated fill/vent flow limits (fill factor 0.67:
+    # 12.4 instead of 18.5 cm^3/s): the start of its 1.5 V step is flow-limited, a ramp that reads as
+    # a longer apparent delay (0.053 s instead of 0.041 s) and lifts the T/2 reading; with the old
+    # limits it reads 1.54 again, and the sensor errors, noise, leak and hysteresis change it by
+    # < 0.01. T4 still reads 0.160 s (the paper's 0.16 s within 5 %, the test above). Bound 1.7:
+    # the measured 1.66 plus 0.04, still 0.05 below the refusal limit.
     method, K, T, fits = identified
     if method == "paper":
         spreads = [f.details["T_spread"] for f in fits]
-        assert max(spreads) < 1.6, spreads
+        assert max(spreads) < 1.7, spreads

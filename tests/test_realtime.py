@@ -10,6 +10,7 @@ from mimo_cmp import scenarios as S
 from mimo_cmp.controllers.pi import IntegralSeparationPI
 from mimo_cmp.evaluation.realtime import BUDGET_FRACTION, best_realtime, latency_rows, realtime_table
 from mimo_cmp.evaluation.table import compare
+from mimo_cmp.plants.actuators import held_reading_inverse, sensor_errors
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.registry import design_head, make
 from mimo_cmp.sim import Scenario, simulate
@@ -54,7 +55,17 @@ def test_delay_shifts_the_applied_command_by_whole_samples(default_plant):
     # the first two samples keep the bumpless start command (the one that holds 0.5 psi) ...
     np.testing.assert_array_equal(b.u_valve[1], b.u_valve[0])
     step = 10.0 / (2**12 - 1)
-    np.testing.assert_allclose(b.u_valve[0], np.round(psi_to_kpa(0.5) / 10.0 / step) * step, atol=1e-12)
+    # On the recalibrated head (issue 11) the command that holds 0.5 psi is not 0.5 psi / K
+    # (0.3443 V, the old head's number): the loop holds the *reading* at 0.5 psi, so the true
+    # pressure is the one whose reading, with this run's zero and span errors (seed 2: zero
+    # -0.12..+0.06 kPa; noise_std = 0 does not remove them), is 0.5 psi, and the valve also feeds
+    # the chamber's leak: u = (1 + R leak) p_true / K. Measured 0.3394-0.3590 V, equal to this
+    # formula through the 12-bit D/A to 1e-12 V (the same tolerance as before).
+    dh = default_plant.head
+    zero, span, _ = sensor_errors([sc.seed], default_plant.sensor)
+    p_true = held_reading_inverse(np.full(4, psi_to_kpa(0.5)), zero[0], span[0])
+    u_hold = (1.0 + dh.resistance * dh.leak) * p_true / dh.valve_gain
+    np.testing.assert_allclose(b.u_valve[0], np.round(u_hold / step) * step, atol=1e-12)
     assert not np.allclose(a.u_valve[1], b.u_valve[1])  # without the delay the step acts at once
     # ... then the command computed two samples earlier, through the 12-bit D/A
     np.testing.assert_allclose(b.u_valve[2], np.round(b.u[0] / step) * step, atol=1e-12)
@@ -73,13 +84,23 @@ def test_realtime_table_and_latency_rows_on_cheap_controllers():
     assert list(rt["controller"]) == names
     assert (rt["step_p99_us"] >= rt["step_median_us"]).all() and (rt["n_steps"] == 149).all()
     assert (rt["real_time"] == (rt["step_p99_us"] < rt["budget_us"])).all()
-    lat = latency_rows(["pi_paper_t2"], controllers, entries, truth, dh, table, delay=1)
-    assert len(lat) == 2 and set(lat["scenario"]) == {e.name for e in entries}
+    lat = latency_rows(names, controllers, entries, truth, dh, table, delay=1)
+    assert len(lat) == 4 and set(lat["scenario"]) == {e.name for e in entries}
     # the delay-free column is the comparison's own number
     ref = table.set_index(["controller", "scenario"])["response_time_s"]
     for r in lat.itertuples():
-        assert r.no_delay == ref[("pi_paper_t2", r.scenario)]
-        assert math.isfinite(r.ratio) and r.ratio > 0
+        assert r.no_delay == ref[(r.controller, r.scenario)]
+        assert r.ratio > 0
+        if (r.controller, r.scenario) == ("pi_paper_t2", "uniform_1psi"):
+            # On the recalibrated head (issue 11: zone 4's valve lag 0.061 s instead of 0.073 s, its
+            # fill/vent flow limits 12.4 instead of 18.5 cm^3/s) one sample of delay leaves the paper's
+            # Kp = 11 loop of the small (15 cm^3) zone 4 in a sustained oscillation, measured between
+            # 0.92 and 1.05 psi up to 4 s, the same with an ideal valve, no leak and an ideal sensor (so
+            # it is the loop's phase margin, not the new valve or sensor errors): it never settles in
+            # +-0.02 psi, and the row says so (inf) instead of a number. On the old head it settled.
+            assert math.isinf(r.delay_1) and math.isinf(r.ratio) and "zone(s) [4] never settled" in r.note
+        else:  # measured 1.02-1.35 (pi_paper_t2 single_c1_1psi 0.69 -> 0.93 s; lqi 1.02, 1.03)
+            assert math.isfinite(r.ratio)
     # one sample of delay is a real change of the closed loop
     assert not np.allclose(lat["no_delay"], lat["delay_1"])
     assert make("pi_paper_t2", dh).capabilities.cost == "negligible"

@@ -20,9 +20,10 @@ Checks of the data against the method's own assumptions (each refusal is a
   ``theta = (T_1/2 - T_2) / 1.5`` (``details["apparent_delay_s"]``) in the message; a
   clearly negative ``theta`` means the response leads ``t_step`` and is refused too.
 
-On the calibrated head the paper's protocol gives spreads of 1.22-1.54 (the valve lag
+On the calibrated head the paper's protocol gives spreads of 1.19-1.66 (the valve lag
 in front of the chamber and the creep behind it are not first order; the edge chamber,
-whose T is shortest, has the largest); a 1.5 V step identified with ``t_step`` 0.2 s
+whose T is shortest, has the largest: the start of its step is also flow-limited by the
+recalibrated fill limit, 1.54 with the old one); a 1.5 V step identified with ``t_step`` 0.2 s
 early reads 1.95, 0.5 s early 2.5; a 0 -> 8 V step, flow-limited, 1.77 (measured with
 ``Plant.default()``, seed 0; ``tests/test_identification.py`` checks these limits).
 """

@@ -15,9 +15,13 @@ Steady-state shortcut
     a second. Only the transients are simulated (:meth:`Recipe.windows`): the ramp up and
     every change of the zone profile between steps, each for ``window_s`` (1.2 s) from
     equilibrium at the previous set pressures, and the ramp down with the tail (the end of
-    the polish). The rest of each hold contributes its set pressure times its remaining time.
-    The check: a window whose last ``settle_s`` (0.2 s) of true pressure is not within
-    ``settle_tol_kpa`` (0.02 kPa) of the set pressure is simulated again, twice as long, up
+    the polish). The rest of each hold contributes its held pressure times its remaining time.
+    The loops hold the sensors' *reading* at the set pressure: the true pressure held is the one
+    whose reading (the run's zero, span and drift errors, drawn from its seed; every window of a
+    recipe uses the recipe's seed) is the set pressure
+    (:func:`~mimo_cmp.plants.actuators.held_reading_inverse`), and that is what the rest of each
+    hold contributes. The check: a window whose last ``settle_s`` (0.2 s) of true pressure is not
+    within ``settle_tol_kpa`` (0.02 kPa) of that held pressure is simulated again, twice as long, up
     to ``max_window_s`` (6 s) or the end of its hold; one still unsettled then is counted,
     and its tail mean is held for the rest of the step instead of the set pressure.
     Windows of equal length, of every wafer in a group, are simulated in one batch.
@@ -46,6 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mimo_cmp import validation as val
+from mimo_cmp.plants.actuators import held_reading_inverse, sensor_errors
 from mimo_cmp.units import kpa_to_psi, psi_to_kpa
 from mimo_cmp.wafer.geometry import N_ZONES
 from mimo_cmp.wafer.profile import PressureLimits, ProfileProblem, removal_target, solve_qp, SMOOTHNESS
@@ -358,7 +363,8 @@ def polish_doses(controller, truth, recipes, seeds, *, dt=0.01, window_s=None, s
         The head it is judged on.
     recipes : sequence of Recipe
     seeds : sequence of int
-        One base noise seed per recipe; window ``j`` of recipe ``i`` uses ``seeds[i] + j``.
+        One noise seed per recipe: the full run and every window of recipe ``i`` use ``seeds[i]``
+        (one run of the sensors: the same zero, span and drift errors, drawn from the seed).
     dt : float, s
     window_s : float, s, optional
         Ramp-up and profile-change window (default :data:`SETTLE_WINDOW_S`).
@@ -395,8 +401,23 @@ def polish_doses(controller, truth, recipes, seeds, *, dt=0.01, window_s=None, s
     wall = np.zeros(n)
     n_tail = max(1, int(round(settle_s / dt)))
 
+    # One recipe is one run of the head's sensors: every window of recipe i uses the seed of the
+    # full run (seeds[i]), so it reads with the same zero, span and drift errors (drawn from the
+    # seed).  A feedback loop holds the *reading* at the set pressure, so the true pressure it holds
+    # is the one whose reading is the set pressure, minus the drift since the tare:
+    # held_reading_inverse(set - drift t, zero, span), not the set pressure itself.
+    sen = truth.sensor
+    if sen.offset_max or sen.span_max or sen.drift_max:
+        zero, span, drift = sensor_errors(seeds, sen)
+    else:
+        zero = span = drift = np.zeros((n, N_ZONES))
+
+    def held_true(i, final, t):
+        """True pressure (kPa) the loop holds when its reading is at ``final`` at time ``t`` (s) of run ``i``."""
+        return held_reading_inverse(np.asarray(final, dtype=float) - drift[i] * t, zero[i], span[i])
+
     def scenario(i, j, w, duration):
-        return Scenario(duration, w["times"], w["setpoints"], p0=w["p0"], seed=seeds[i] + j, dt=dt,
+        return Scenario(duration, w["times"], w["setpoints"], p0=w["p0"], seed=seeds[i], dt=dt,
                         name=f"recipe {i} {w['kind']}")
 
     def run(jobs):
@@ -436,10 +457,11 @@ def polish_doses(controller, truth, recipes, seeds, *, dt=0.01, window_s=None, s
                 if w["step"] is None:
                     continue
                 tail = p[-n_tail:].mean(axis=0)
+                aim = held_true(key[0], w["final"], lengths[key] - 0.5 * n_tail * dt)  # the window's own clock
                 rc = recipes[key[0]]
                 room = rc.step_starts_s()[w["step"]] + rc.hold_s[w["step"]] - w["t0"]  # window + the rest of its hold
                 longer = min(2.0 * lengths[key], w_max, room)
-                if np.any(np.abs(tail - w["final"]) > tol) and longer > lengths[key] + 0.5 * dt:
+                if np.any(np.abs(tail - aim) > tol) and longer > lengths[key] + 0.5 * dt:
                     lengths[key] = longer
                     extended[key[0]] += 1
                     again.append(key)
@@ -453,12 +475,16 @@ def polish_doses(controller, truth, recipes, seeds, *, dt=0.01, window_s=None, s
             if w["step"] is None:
                 continue
             tail = p[-n_tail:].mean(axis=0)
-            held = w["final"]
-            if np.any(np.abs(tail - w["final"]) > tol):
+            aim = held_true(i, w["final"], lengths[(i, j)] - 0.5 * n_tail * dt)
+            start = w["t0"] + lengths[(i, j)]
+            rest = max(rc.step_starts_s()[w["step"]] + rc.hold_s[w["step"]] - start, 0.0)
+            # the rest of the step on the recipe's clock: the drift moves the held true pressure
+            # linearly (held_reading_inverse is linear to 1e-3 over it), so its mean is at mid-rest
+            held = held_true(i, w["final"], start + 0.5 * rest)
+            if np.any(np.abs(tail - aim) > tol):
                 unsettled[i] += 1
                 held = tail
-            rest = rc.step_starts_s()[w["step"]] + rc.hold_s[w["step"]] - (w["t0"] + lengths[(i, j)])
-            dose[i] += held * max(rest, 0.0)
+            dose[i] += held * rest
     planned = np.stack([rc.planned_dose() for rc in recipes])
     return PolishRecord(dose_kpa_s=dose, planned_kpa_s=planned, iae_psi_s=iae, unsettled=unsettled,
                         extended=extended, wall_peak_psi=wall)
@@ -536,7 +562,7 @@ def run_cascades(factory, r2rs, process, realisation, plan: RecipePlan, *, truth
     truth : Plant, optional
         The head (default ``Plant.default()``).
     seed : int
-        Base noise seed: wafer ``k`` uses ``seed + 100 k`` (and ``+ j`` for its window ``j``).
+        Base noise seed: wafer ``k`` uses ``seed + 100 k`` (all its windows too).
     dt : float, s
     limits : PressureLimits, optional
     smoothness : float
