@@ -575,7 +575,13 @@ class LTVMPC(LoopedController):
         only the vectors are (the nominal prediction is still recomputed every step). ``0``: rebuild
         every step.
     disturbance_filter : float in (0, 1]
-        Weight of the newest sample in the output-disturbance filter ``d``.
+        Weight of the newest sample in the output-disturbance filter ``d``. Default 0.4 (0.2 on the head
+        before issue 11): the recalibrated head's slower supply (fill limit 0.67x) makes the fill-limited rise
+        longer, the design head's errors (volume, resistance, walls) build a larger prediction error in it,
+        and a filter of 0.2 let ``d`` lag it at arrival (zone 1 held 0.14-0.16 kPa below the set pressure,
+        just outside the 0.02 psi band, for 0.1 s: 0.58 s at uniform 2 psi). 0.4: 0.47-0.48 s (seeds 0-4)
+        with the coupling peaks of the single-chamber steps at most 1.39x the PI's (0.35: 0.51 s; 0.45 and
+        0.5: zone 1's coupling 1.79x the PI's).
     n_substeps : int
         RK4 steps per sample in the prediction (default 2: the simulator's integrator, 2 x 5 ms; one
         step of 10 ms is off by up to 0.04 in an entry of the discrete ``A`` against the exact
@@ -596,7 +602,7 @@ class LTVMPC(LoopedController):
     name = "mpc_ltv"
 
     def __init__(self, *, head=None, backend="daqp", solver_settings=None, qp_form=None, linearization="current",
-                 relinearize_tol=1e-3, disturbance_filter=0.2, n_substeps=2, smooth_flow=DEFAULT_SMOOTH_FLOW,
+                 relinearize_tol=1e-3, disturbance_filter=0.4, n_substeps=2, smooth_flow=DEFAULT_SMOOTH_FLOW,
                  compile=True, safe_command="hold", dt=0.01, u_min=0.0, u_max=10.0, **settings):
         super().__init__(dt=dt, u_min=u_min, u_max=u_max)
         from mimo_cmp.controllers.mpc.controller import make_backend
