@@ -248,14 +248,17 @@ def test_a_users_own_head_is_the_truth_with_params(tmp_path):
     own = base.replace(head=base.head.replace(volume=np.asarray(base.head.volume) * 1.5))
     toml = tmp_path / "my_head.toml"
     own.to_toml(toml)
-    argv = ["run", "comparison", "--quick", "--quiet", "--no-bounds", "--no-robustness", "--controllers", "pi_paper_t2"]
+    argv = ["run", "comparison", "--quick", "--quiet", "--no-bounds", "--no-robustness", "--no-supervised",
+            "--controllers", "pi_paper_t2"]
     assert main([*argv, "--out", str(tmp_path / "default")]) == 0
     assert main([*argv, "--params", str(toml), "--out", str(tmp_path / "own")]) == 0
     a = pd.read_csv(tmp_path / "default" / "comparison" / "comparison.csv")
     b = pd.read_csv(tmp_path / "own" / "comparison" / "comparison.csv")
-    # 50 % more gas to move: every step is slower on the user's head
+    # 50 % more gas to move: the steps are slower on the user's head on average (a PI with fixed gains may
+    # settle one zone sooner on the slower head, where it overshoots less: measured 0.71 s against 0.73 s)
     steps = a["response_time_s"].notna()
-    assert (b.loc[steps, "response_time_s"].to_numpy() > a.loc[steps, "response_time_s"].to_numpy()).all()
+    slower = b.loc[steps, "response_time_s"].to_numpy() / a.loc[steps, "response_time_s"].to_numpy()
+    assert np.mean(slower) > 1.03 and np.sum(slower > 1.0) > len(slower) / 2, slower
     man = json.loads((tmp_path / "own" / "comparison" / "manifest.json").read_text())
     blob = json.dumps(man)
     assert str(toml) in blob

@@ -85,9 +85,12 @@ def time_optimal_bounds(entries, head, *, cache_path=None, n_jobs=2, recompute=F
 def attach_bounds(table, entries, bounds):
     """Fill ``t_opt_s`` and ``ratio_to_t_opt`` (in place) from :func:`time_optimal_bounds`; notes say why not.
 
-    The ratio is the controller's response time on the true pressures (max over zones)
-    over the bound; it is given only for a bound with status ``"optimal"`` verified on the
-    exact model.
+    The ratio is the controller's response time on its readings (``response_time_s``, max over
+    zones: what the paper and the controller judge) over the bound; it is given only for a bound
+    with status ``"optimal"`` verified on the exact model. The true pressures' response time
+    (``response_time_true_s``) is not used: a calibrated sensor reads up to its zero error
+    (0.19 kPa, about 0.028 psi) off the true pressure, so a loop that holds its reading exactly
+    can leave the true pressure outside the 0.02 psi band for good (``inf``).
     """
     kinds = {e.name: e for e in entries}
     for i, row in table.iterrows():
@@ -104,7 +107,7 @@ def attach_bounds(table, entries, bounds):
             b = bounds[e.name]
             table.at[i, "t_opt_s"] = b["t_opt_s"]
             if b["status"] == "optimal" and b["verified"] and np.isfinite(b["t_opt_s"]):
-                ratio = row["response_time_true_s"] / b["t_opt_s"]
+                ratio = row["response_time_s"] / b["t_opt_s"]
                 table.at[i, "ratio_to_t_opt"] = ratio
                 if ratio < 1.0:  # cannot happen with a right bound: flag it loudly, never hide it
                     add = "WARNING: faster than the time-optimal bound: the bound is wrong, check it"

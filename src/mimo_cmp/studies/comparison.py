@@ -38,10 +38,15 @@ compute times are not reproducible and go to ``timing.csv`` only.
 
 Budget
 ------
-Every controller runs every scenario in the default mode. A controller listed in
-:data:`DEFAULT_BUDGET` (none by default) would run only the scenarios given there, the
-other cells carrying the note ``not run in the default mode (budget) ...``. ``--full``
-adds every Table 1 set pressure, 3 noise seeds and 1000 Monte Carlo plants.
+The main job must stay under 10 minutes on two cores. In the default mode a controller
+listed in :data:`DEFAULT_BUDGET_GROUPS` runs only the scenario groups given there, the other cells
+carrying the note ``not run in the default mode (budget) ...``: the converged NMPC (the
+accuracy reference, ~33 ms per step) and the two duplicate QP backends (cvxpy, and OSQP for the
+re-linearised MPC: the same QP as DAQP, first moves within 1e-3 V) run the four single-chamber
+steps; the
+supervised variants of the looped controllers (one run per scenario; the supervisor adds about
+2.5 ms per sample and run) run the fault scenarios. ``--full`` runs every controller on every
+scenario and adds every Table 1 set pressure, 3 noise seeds and 1000 Monte Carlo plants.
 
 This module holds the study's arguments and orchestration; the numbers come from
 :mod:`mimo_cmp.evaluation` (per-run evaluation, table, ranking, bounds, Monte Carlo,
@@ -72,11 +77,27 @@ from mimo_cmp.validation import InputValueError
 DESCRIPTION = ("Controller comparison: every registered controller on the scenario suite (steps, profiles, recipe, "
                "disturbances, faults), time-optimal bound, ranking, Monte Carlo robustness")
 
-#: controller (registry name) -> the scenarios it runs in the default mode, for controllers too slow to
-#: run them all. Empty: every controller runs every scenario (measured on this 2-core machine, the two
-#: slowest, the NMPC at ~11 ms and cvxpy at ~4 ms per step, take about 100 s and 40 s of the ~3.5 min
-#: run). ``compare(budget=...)`` keeps the mechanism for users with slower controllers.
-DEFAULT_BUDGET: dict = {}
+_STEP_GROUPS = ("single", "uniform", "profile")
+#: controller (registry name) -> the scenario groups it runs in the default mode (``--full``: all), for
+#: controllers too slow to run them all inside the main job's 10 minutes (per step on this 2-core machine:
+#: the converged NMPC ~33 ms, cvxpy ~17 ms, the re-linearised MPC on OSQP ~6 ms; the supervisor ~2.5 ms per
+#: sample and run of a looped controller). ``compare(budget=...)`` takes scenario names.
+DEFAULT_BUDGET_GROUPS: dict = {
+    "nmpc": ("single",),
+    "mpc_cvxpy": ("single",),
+    "mpc_ltv_osqp": ("single",),
+    "nmpc+sup": (), "mpc_cvxpy+sup": (), "mpc_ltv_osqp+sup": (),
+    **{n + "+sup": ("fault",) for n in ("mpc_osqp", "mpc_daqp", "mpc_casadi", "nmpc_rti", "mpc_ltv_daqp",
+                                        "lqi_scheduled", "dynamic_ideal_scheduled")},
+}
+
+
+def default_budget(names, entries):
+    """The default mode's budget of ``names`` on ``entries``: name -> scenario names (:data:`DEFAULT_BUDGET_GROUPS`)."""
+    return {n: [e.name for e in entries if e.group in groups]
+            for n, groups in DEFAULT_BUDGET_GROUPS.items() if n in names}
+
+
 #: controllers of the Monte Carlo in the default mode (the cheap, vectorised ones plus one MPC)
 ROBUST_DEFAULT = ("pi_paper_t2", "pi_tuned", "static_decoupler", "dynamic_ideal", "svd", "lqi", "mpc_daqp")
 
@@ -164,10 +185,10 @@ def _settings(ctx, args):
     check_arguments(args)
     names = list(getattr(args, "controllers", None) or REGISTRY)
     names = names if getattr(args, "no_supervised", False) else with_supervised(names)  # bare and supervised rows
+    entries = suite_mod.suite(seed=ctx.seed, full=full, quick=quick)
     return dict(full=full, quick=quick, params=params, truth=truth, dh=design_head(truth), names=names,
-                n_seeds=getattr(args, "n_seeds", None) or (3 if full else 1),
-                entries=suite_mod.suite(seed=ctx.seed, full=full, quick=quick),
-                budget={} if full else {n: s for n, s in DEFAULT_BUDGET.items() if n in names},
+                n_seeds=getattr(args, "n_seeds", None) or (3 if full else 1), entries=entries,
+                budget={} if full else default_budget(names, entries),
                 n_jobs=getattr(args, "n_jobs", -1))
 
 
@@ -251,7 +272,10 @@ def _realtime(ctx, args, st, controllers, table, summary):
     entries = st["entries"]
     timing_entry = next((e for e in entries if e.group == "recipe"), entries[0])
     ctx.log(f"  step times on one run of {timing_entry.name} (compute-time verdict) ...")
-    rt = realtime_table(controllers, st["truth"], st["dh"], timing_entry.scenario, log=ctx.log)
+    # the bare controllers, and the supervisor's cost on the paper's PI (the supervisor adds about the same
+    # per sample to any controller; every supervised run's own step times are in timing.csv)
+    timed = {n: c for n, c in controllers.items() if not n.endswith("+sup") or n == "pi_paper_t2+sup"}
+    rt = realtime_table(timed, st["truth"], st["dh"], timing_entry.scenario, log=ctx.log)
     ctx.write_table("realtime", rt, title=f"Per-step compute time on one run of {timing_entry.name}, us (machine "
                     f"dependent); real-time: p99 under {BUDGET_FRACTION:g} x dt", echo=ctx.verbose)
     best = best_realtime(summary, rt)
@@ -262,7 +286,8 @@ def _realtime(ctx, args, st, controllers, table, summary):
     chosen = ranked_rt[:getattr(args, "latency_controllers", 3)]
     if chosen:
         ctx.log(f"  one sample of latency: {', '.join(chosen)} ...")
-        lat = latency_rows(chosen, controllers, entries, st["truth"], st["dh"], table, delay=1)
+        steps = [e for e in entries if e.group in _STEP_GROUPS]  # what a sample of latency costs: the steps
+        lat = latency_rows(chosen, controllers, steps, st["truth"], st["dh"], table, delay=1)
         ctx.write_table("latency", lat, title="One sample (10 ms) of computation delay: primary metric with and "
                         "without it, the best real-time controllers", echo=False)
     return rt, best, lat

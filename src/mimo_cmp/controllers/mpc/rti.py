@@ -120,9 +120,12 @@ DEFAULT_DISTURBANCE_RELEASE = 0.1
 #: smaller steps, and the 0.125 psi stairs of a ramped recipe, do not (their transients are short, and a hold would
 #: only delay the correction of the model error)
 DEFAULT_HOLD_MIN_STEP = psi_to_kpa(0.4)
-#: default ``kf_q_d`` of the real-time NMPC, kPa^2 per sample in pressure units: faster than the converged
-#: NMPC's :data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_D`, which has no disturbance hold (``docs/mpc.md``)
-RTI_KF_Q_D = 3.0
+#: default ``kf_q_d`` of the real-time NMPC, kPa^2 per sample in pressure units: the converged NMPC's
+#: :data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_D`. On the recalibrated head (issue 11) the faster 3.0 chosen
+#: on the previous head leaves profile_wall_limit 3.13 s slow with a 0.45 psi wall excess (the valve-offset
+#: estimate runs away while the walls saturate); 1.0 gives 0.34 s and no excess, the same steps, and event IAEs
+#: 15-23 % higher (supply drop 0.0212, leak 0.0019, pad load 0.0392 psi s; comparison judge, seed 0)
+RTI_KF_Q_D = 1.0
 #: DAQP's constraint-state bits (warm start): active, and active at the lower bound
 _ACTIVE, _LOWER = 1, 2
 
