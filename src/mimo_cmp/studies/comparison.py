@@ -38,7 +38,8 @@ compute times are not reproducible and go to ``timing.csv`` only.
 
 Budget
 ------
-The main job must stay under 10 minutes on two cores. In the default mode a controller
+The main job is kept short (the aim is 10 minutes on two cores; about 15 today). In the default mode a
+controller
 listed in :data:`DEFAULT_BUDGET_GROUPS` runs only the scenario groups given there, the other cells
 carrying the note ``not run in the default mode (budget) ...``: the converged NMPC (the
 accuracy reference, ~33 ms per step) and the two duplicate QP backends (cvxpy, and OSQP for the
@@ -79,7 +80,7 @@ DESCRIPTION = ("Controller comparison: every registered controller on the scenar
 
 _STEP_GROUPS = ("single", "uniform", "profile")
 #: controller (registry name) -> the scenario groups it runs in the default mode (``--full``: all), for
-#: controllers too slow to run them all inside the main job's 10 minutes (per step on this 2-core machine:
+#: controllers too slow to run them all in a short main job (per step on this 2-core machine:
 #: the converged NMPC ~33 ms, cvxpy ~17 ms, the re-linearised MPC on OSQP ~6 ms; the supervisor ~2.5 ms per
 #: sample and run of a looped controller). ``compare(budget=...)`` takes scenario names.
 DEFAULT_BUDGET_GROUPS: dict = {
