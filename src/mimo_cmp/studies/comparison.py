@@ -38,16 +38,14 @@ compute times are not reproducible and go to ``timing.csv`` only.
 
 Budget
 ------
-The main job is kept short (the aim is 10 minutes on two cores; about 15 today). In the default mode a
-controller
-listed in :data:`DEFAULT_BUDGET_GROUPS` runs only the scenario groups given there, the other cells
-carrying the note ``not run in the default mode (budget) ...``: the converged NMPC (the
-accuracy reference, ~33 ms per step) and the two duplicate QP backends (cvxpy, and OSQP for the
-re-linearised MPC: the same QP as DAQP, first moves within 1e-3 V) run the four single-chamber
-steps; the
-supervised variants of the looped controllers (one run per scenario; the supervisor adds about
-2.5 ms per sample and run) run the fault scenarios. ``--full`` runs every controller on every
-scenario and adds every Table 1 set pressure, 3 noise seeds and 1000 Monte Carlo plants.
+The main job is kept short (the aim is 10 minutes on two cores; about 15 today). In the
+default mode a controller listed in :data:`DEFAULT_BUDGET_GROUPS` runs only the scenario groups
+given there, the other cells carrying the note ``not run in the default mode (budget) ...``:
+the converged NMPC (the accuracy reference, ~33 ms per step) and the two duplicate QP backends
+(cvxpy, and OSQP for the re-linearised MPC: the same QP as DAQP, first moves within 1e-3 V) run
+the four single-chamber steps; the supervised variants of the looped controllers (one run per
+scenario; the supervisor adds about 2.5 ms per sample and run) run the fault scenarios.
+``--full`` runs every controller on every scenario and adds every Table 1 set pressure, 3 noise seeds and 1000 Monte Carlo plants.
 
 This module holds the study's arguments and orchestration; the numbers come from
 :mod:`mimo_cmp.evaluation` (per-run evaluation, table, ranking, bounds, Monte Carlo,
