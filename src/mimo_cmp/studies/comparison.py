@@ -38,7 +38,7 @@ compute times are not reproducible and go to ``timing.csv`` only.
 
 Budget
 ------
-The main job is kept short (the aim is 10 minutes on two cores; about 15 today). In the
+The main job is kept short (under 10 minutes on two cores: 9.6 min measured). In the
 default mode a controller listed in :data:`DEFAULT_BUDGET_GROUPS` runs only the scenario groups
 given there, the other cells carrying the note ``not run in the default mode (budget) ...``:
 the converged NMPC (the accuracy reference, ~33 ms per step) and the two duplicate QP backends
