@@ -216,7 +216,9 @@ class Controller(abc.ABC):
                 "capabilities": self.capabilities.to_dict(), "design": self.design_info()}
 
     @staticmethod
-    def _check_io(y, r):
+    def _check_shapes(y, r):
+        """``(y, r)`` as float arrays of shape ``(4,)`` or ``(B, 4)``, ``r`` broadcast to ``y``; ``ValueError``
+        otherwise (values are not checked: see :meth:`_check_io`)."""
         y = np.asarray(y, dtype=float)
         r = np.asarray(r, dtype=float)
         if y.shape[-1:] != (4,) or y.ndim > 2:
@@ -225,6 +227,11 @@ class Controller(abc.ABC):
             r = np.broadcast_to(r, y.shape) if r.shape == (4,) else r
             if r.shape != y.shape:
                 raise ValueError(f"r must have the shape of y {y.shape}, got {r.shape}")
+        return y, r
+
+    @staticmethod
+    def _check_io(y, r):
+        y, r = Controller._check_shapes(y, r)
         # one product for the usual case: a NaN or inf anywhere in y or r makes y . r non-finite (inf * 0
         # is NaN); the exact checks only then (they also pass an overflow of huge finite values)
         if not math.isfinite(y @ r if y.ndim == 1 else float(np.vdot(y, r))):

@@ -149,14 +149,7 @@ class Supervisor(Controller):
         self._info = None
 
     def _check(self, y, r):
-        y = np.asarray(y, dtype=float)
-        r = np.asarray(r, dtype=float)
-        if y.shape[-1:] != (4,) or y.ndim > 2:
-            raise ValueError(f"y must have shape (4,) or (B, 4), got {y.shape}")
-        if r.shape != y.shape:
-            r = np.broadcast_to(r, y.shape) if r.shape == (4,) else r
-            if r.shape != y.shape:
-                raise ValueError(f"r must have the shape of y {y.shape}, got {r.shape}")
+        y, r = self._check_shapes(y, r)  # a NaN reading is the supervisor's to judge: values checked here
         if not np.isfinite(r).all():
             raise ValueError("reference r contains NaN or inf")
         dead = ~np.any(np.isfinite(y), axis=-1)

@@ -619,7 +619,12 @@ class MPC(LoopedController):
         return U.reshape(f.N, N_U)
 
     def _fallback(self, m):
-        """Shifted previous plan while it lasts, then the safe command; always rate-limited."""
+        """Shifted previous plan while it lasts, then the safe command; always rate-limited.
+
+        Shared by the re-linearised MPC (:class:`~mimo_cmp.controllers.mpc.ltv.LTVMPC`): ``m`` needs
+        ``plan``, ``plan_age`` and ``u_prev``; ``self`` ``safe_command``, ``settings.du_max``, ``u_min``,
+        ``u_max``.
+        """
         if m.plan is not None and m.plan_age + 1 < m.plan.shape[0]:
             m.plan_age += 1
             u = m.plan[m.plan_age]

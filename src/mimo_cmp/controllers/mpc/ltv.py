@@ -55,6 +55,7 @@ import scipy.linalg
 from mimo_cmp import validation
 from mimo_cmp.controllers.base import Capabilities, LoopedController, MemberStep
 from mimo_cmp.controllers.mpc.backends import USABLE
+from mimo_cmp.controllers.mpc.controller import MPC
 from mimo_cmp.controllers.mpc.formulation import (
     N_SLACK,
     N_U,
@@ -856,13 +857,4 @@ class LTVMPC(LoopedController):
             return None
         return U.copy()
 
-    def _fallback(self, m):
-        """Shifted previous plan while it lasts, then the safe command; always rate-limited."""
-        if m.plan is not None and m.plan_age + 1 < m.plan.shape[0]:
-            m.plan_age += 1
-            u = m.plan[m.plan_age]
-        else:
-            m.plan = None
-            u = m.u_prev if isinstance(self.safe_command, str) else self.safe_command
-        du = self.settings.du_max
-        return np.clip(np.clip(u, m.u_prev - du, m.u_prev + du), self.u_min, self.u_max)
+    _fallback = MPC._fallback  # the fixed MPC's: shifted plan, then the safe command, rate-limited
