@@ -17,6 +17,7 @@ from mimo_cmp.controllers.base import OpenLoop
 from mimo_cmp.controllers.pi import IntegralSeparationPI
 from mimo_cmp.plants.head import (
     NX,
+    SIM_SUBSTEPS,
     SL_P,
     casadi_dynamics,
     chamber_volume,
@@ -162,7 +163,7 @@ def _rk4_vs_radau(head, seed=0, n_cmd=100, dt=0.01, u_max=10.0):
         sol = solve_ivp(lambda t, z: dynamics(z, u, prm), (0.0, dt), xr, method="Radau", rtol=1e-10, atol=1e-10)
         assert sol.success
         xr = sol.y[:, -1]
-        x = rk4(x, u[None], prm, dt / 4, 4)  # the simulator's default: 4 sub-steps per sample
+        x = rk4(x, u[None], prm, dt / SIM_SUBSTEPS, SIM_SUBSTEPS)  # the simulator's default sub-steps
         worst = max(worst, float(np.max(np.abs(x[0, SL_P] - xr[SL_P]))))
     return worst
 
@@ -170,9 +171,10 @@ def _rk4_vs_radau(head, seed=0, n_cmd=100, dt=0.01, u_max=10.0):
 @pytest.mark.slow
 def test_rk4_matches_adaptive_reference(default_plant):
     err = _rk4_vs_radau(default_plant.head)
-    # measured 3.2e-3 kPa (seed 0, commands 0..10 V): the flow limit clips the right-hand
-    # side, which is not smooth there, so RK4 loses its 4th order; bound ~2x measured
-    assert err < 6.5e-3, err
+    # measured 2.4e-3 kPa at 3 sub-steps (seed 0, commands 0..10 V; 8.6e-3 at 2, 3.6e-3 at 4: not
+    # monotone, the error depends on where the kink falls in a step): the flow limit clips the
+    # right-hand side, which is not smooth there, so RK4 loses its 4th order; bound ~2x measured
+    assert err < 5e-3, err
 
 
 @pytest.mark.slow
@@ -180,8 +182,9 @@ def test_rk4_error_comes_from_the_flow_limit(default_plant):
     # same commands without the flow limit: smooth right-hand side, 4th-order accurate
     head = default_plant.head.replace(fill_max=1e6, vent_max=1e6)
     err = _rk4_vs_radau(head)
-    # measured 3.0e-5 kPa on the head calibrated for issue 11 (1.4e-5 on the previous one); bound ~2x measured
-    assert err < 6e-5, err
+    # measured 1.07e-4 kPa at 3 sub-steps on the head calibrated for issue 11 (6.2e-4 at 2, 3.1e-5 at 4:
+    # fourth order, (4/3)^4 = 3.2); bound ~2x measured
+    assert err < 2.2e-4, err
 
 
 # --------------------------------------------------------------------------- coupling (paper Figs. 4-6)
@@ -254,3 +257,19 @@ def test_zone3_coupling_stronger_than_zone1(step_runs, amp_psi):
     z3, z1 = step_runs(3, amp_psi), step_runs(1, amp_psi)
     # paper Fig. 5: walls (2,3), (3,4) couple more strongly than (1,2)
     assert min(z3["peak"][1], z3["peak"][3]) > z1["peak"][1], (z3["peak"], z1["peak"])
+
+
+@pytest.mark.slow
+def test_closed_loop_step_matches_dop853_within_the_benchmark_target(default_plant):
+    """Issue 11's accuracy target on the benchmark's own case: the paper's PI stepping all zones from rest,
+    its valve commands replayed open loop through DOP853 at rtol = atol = 1e-12; the largest pressure
+    difference lies in the first samples (the supply-flow limit switching inside an RK4 step), so the
+    first second decides it. Measured 3.0e-3 kPa at the default 3 sub-steps (1.3e-2 at 2)."""
+    from mimo_cmp.evaluation.baselines import REFERENCE_SOLVER, replay, scenario, solve_ivp_integrator
+
+    sc = scenario(duration=1.0, seed=0)
+    res = simulate(default_plant, IntegralSeparationPI.paper_table2(), sc, seeds=0)
+    assert res.meta["n_substeps"] == SIM_SUBSTEPS
+    p_ref = replay(default_plant, sc, res.u_valve, solve_ivp_integrator(default_plant.head, REFERENCE_SOLVER))
+    err = float(np.max(np.abs(res.p - p_ref)))
+    assert err <= 0.005, err  # the benchmark's target (issue 11), kPa

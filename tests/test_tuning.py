@@ -80,17 +80,24 @@ def test_table3_gains_meet_the_spec_all_together(tuning, default_plant):
     assert all(np.isfinite(j2))
 
 
+#: noise seeds of the all-together comparison: a single seed decides the ordering by chance (seed 0 alone
+#: gives 0.469 s for Table 3 against 0.476 s for Table 2; seeds 1-4 give the opposite)
+ALL_TOGETHER_SEEDS = (0, 1, 2, 3, 4)
+
+
 @pytest.mark.xfail(strict=True, reason=(
     "the paper's observation does not reproduce on the recalibrated head (issue 11): the automated third step "
-    "(coordinate sweeps over four conditions) ends with a mean all-together response of 0.500 s against Table 2's "
-    "0.476 s on the truth (0.484 against 0.478 s on the design head it is tuned on), seed 0; on the previous head "
-    "it was faster. Strict: a tuning that recovers the paper's ordering turns this into a failure to remove the mark"))
+    "(coordinate sweeps over four conditions) ends with a mean all-together response of 0.495 s against Table 2's "
+    "0.467 s on the truth over noise seeds 0-4 (seed 0 alone: 0.469 against 0.476 s); on the previous head it was "
+    "faster. Strict: a tuning that recovers the paper's ordering turns this into a failure to remove the mark"))
 def test_table3_step_improves_all_together_response(tuning, default_plant):
     """Table 3 gains beat Table 2 gains with all four chambers inflated together, on the simulated head (the
-    paper's claim for its Table 3)."""
-    m2 = all_together_metrics(default_plant, IntegralSeparationPI(**tuning.table2))
-    m3 = all_together_metrics(default_plant, IntegralSeparationPI(**tuning.table3))
-    assert np.mean(m3["response_time_s"]) < np.mean(m2["response_time_s"])
+    paper's claim for its Table 3), on the mean over :data:`ALL_TOGETHER_SEEDS`."""
+    def mean_response(gains):
+        return np.mean([all_together_metrics(default_plant, IntegralSeparationPI(**gains), seed=s)["response_time_s"]
+                        for s in ALL_TOGETHER_SEEDS])
+
+    assert mean_response(tuning.table3) < mean_response(tuning.table2)
 
 
 def test_tune_loops_returns_grid_values(default_plant):

@@ -1,49 +1,24 @@
 """The notebook studies/wafer.ipynb: stored without outputs, runs clean, and its numbers hold."""
 
-import json
 from pathlib import Path
 
 import pytest
+from notebook_runner import assert_stored_without_outputs, run_and_read
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOK = REPO / "studies" / "wafer.ipynb"
-MARK = "NOTEBOOK_RESULTS_JSON="
 
 pytestmark = pytest.mark.skipif(not NOTEBOOK.is_file(), reason="not run from a checkout (no studies/ folder)")
 
 
-def _nbformat():
-    return pytest.importorskip("nbformat", reason="nbformat not installed (pip install '.[test]')")
-
-
 def test_notebook_is_stored_without_outputs():
-    nbformat = _nbformat()
-    nb = nbformat.read(NOTEBOOK, as_version=4)
-    nbformat.validate(nb)
-    code = [c for c in nb.cells if c.cell_type == "code"]
-    assert code, "the notebook has no code cells"
-    for c in code:
-        assert c.outputs == [] and c.execution_count is None, "clear the outputs before committing"
+    assert_stored_without_outputs(NOTEBOOK)
 
 
 @pytest.mark.slow
 def test_notebook_runs_and_its_numbers_hold():
-    nbformat = _nbformat()
-    nbclient = pytest.importorskip("nbclient", reason="nbclient not installed (pip install '.[test]')")
-    pytest.importorskip("ipykernel", reason="ipykernel not installed (pip install '.[test]')")
-    nb = nbformat.read(NOTEBOOK, as_version=4)
-    nb.cells.append(nbformat.v4.new_code_cell(
-        "import json as _json\n"
-        f"print({MARK!r} + _json.dumps({{'fig13': fig13_wiwnu, 'profile': profile, 'pad': pad, "
-        "'sigma': msvd.sigma.tolist()}))"
-    ))
-    client = nbclient.NotebookClient(nb, kernel_name="python3", timeout=300,
-                                     resources={"metadata": {"path": str(NOTEBOOK.parent)}})
-    client.execute()
-    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
-    assert not errors, errors
-    text = "".join(o.get("text", "") for o in nb.cells[-1].outputs if o.output_type == "stream")
-    out = json.loads(next(ln for ln in text.splitlines() if ln.startswith(MARK))[len(MARK):])
+    out = run_and_read(NOTEBOOK, "{'fig13': fig13_wiwnu, 'profile': profile, 'pad': pad, 'sigma': msvd.sigma.tolist()}",
+                       timeout=300)
     # (a) nearly uniform at 1 psi
     assert 0.0 < out["fig13"] < 1.5
     # (b) every shape: the QP at least as flat as least squares (to the smoothness term), better than uniform

@@ -18,8 +18,8 @@ Formulation (an optimal-control problem on the *exact* nonlinear model)
   (hits its iteration limit) near the feasibility boundary, where the optimal
   commands ride the fill limit. The bound is therefore **verified**: the
   optimal command sequence is replayed on the exact model with the
-  simulator's :func:`~mimo_cmp.sim.simulator.rk4` (same parameters, same 2
-  sub-steps), and an ``N`` counts as feasible only if the replay keeps the full
+  simulator's :func:`~mimo_cmp.sim.simulator.rk4` (same parameters, the same
+  :data:`~mimo_cmp.plants.head.SIM_SUBSTEPS` sub-steps), and an ``N`` counts as feasible only if the replay keeps the full
   band (``verified_on_exact_model``). To leave room for the smoothing error
   (about 3e-4 kPa) the OCP asks for the band narrowed by ``band_margin_kpa``
   = 1e-3 kPa.
@@ -28,7 +28,7 @@ Formulation (an optimal-control problem on the *exact* nonlinear model)
   rated range). No sensor noise, no dead band, no D/A quantisation: those
   only make a real controller slower.
 * **Integration**: multiple shooting, one node per sample, RK4 with the
-  simulator's 2 sub-steps per sample.
+  simulator's sub-steps per sample (:data:`~mimo_cmp.plants.head.SIM_SUBSTEPS`).
 * **Time**: bisection on ``N`` (feasibility is assumed monotone in ``N``),
   between the rigorous :func:`mass_bound` (below it no ``N`` is tried) and
   the first feasible ``N`` of a doubling search (from 10 samples up to ``n_max``). For a given ``N`` an *elastic* feasibility
@@ -77,6 +77,7 @@ import numpy as np
 from mimo_cmp import validation
 from mimo_cmp.plants.head import (
     NX,
+    SIM_SUBSTEPS,
     SL_P,
     SL_VALVE,
     casadi_ops,
@@ -218,7 +219,7 @@ def mass_bound(head: HeadParams, p0_kpa, r_kpa, *, band_kpa=psi_to_kpa(0.02)):
     return out
 
 
-def replay(head: HeadParams, p0_kpa, u, *, dt=0.01, n_substeps=2):
+def replay(head: HeadParams, p0_kpa, u, *, dt=0.01, n_substeps=SIM_SUBSTEPS):
     """Chamber pressures at the samples when the commands ``u`` (n, 4) V are held from ``p0``.
 
     Uses the simulator's :func:`~mimo_cmp.sim.simulator.rk4` (the exact model).
@@ -367,7 +368,7 @@ class _Problem:
 
 
 def time_optimal_response(head: HeadParams, p0_kpa, r_kpa, *, band_psi=0.02, dt=0.01, n_max=150,
-                          n_min=None, n_hold=50, n_substeps=2, u_max=VALVE_RATED_RANGE_V[1],
+                          n_min=None, n_hold=50, n_substeps=SIM_SUBSTEPS, u_max=VALVE_RATED_RANGE_V[1],
                           terminal_tol_kpa=psi_to_kpa(0.02), feas_tol_kpa=1e-6, du_weight=1e-6,
                           n_starts=2, max_iter=150, smooth_flow=0.1, band_margin_kpa=1e-3,
                           ipopt_options=None) -> TimeOptimalResult:
@@ -392,7 +393,7 @@ def time_optimal_response(head: HeadParams, p0_kpa, r_kpa, *, band_psi=0.02, dt=
     n_hold : int
         Samples after ``N`` over which the band must hold (default 50: 0.5 s).
     n_substeps : int
-        RK4 sub-steps per sample (the simulator's 2).
+        RK4 sub-steps per sample (default the simulator's, :data:`~mimo_cmp.plants.head.SIM_SUBSTEPS`).
     u_max : float, V
         Upper command limit (rated 10 V; the lower is 0 V).
     terminal_tol_kpa : float or None, kPa

@@ -23,7 +23,7 @@ import numpy as np
 
 from mimo_cmp.controllers.base import OpenLoop
 from mimo_cmp.identification.arx import ArxModel
-from mimo_cmp.plants.head import flow, prepare
+from mimo_cmp.plants.head import SIM_SUBSTEPS, flow, prepare
 from mimo_cmp.plants.params import N_ZONES, Plant
 from mimo_cmp.sim.scenario import Scenario
 from mimo_cmp.sim.simulator import simulate
@@ -44,7 +44,7 @@ __all__ = [
 COUPLING_STEP_V = 0.3
 
 
-def run_excitation(plant, u, *, dt=0.01, p0=None, seed=0, n_substeps=2, record_states=False):
+def run_excitation(plant, u, *, dt=0.01, p0=None, seed=0, n_substeps=SIM_SUBSTEPS, record_states=False):
     """Apply a command sequence open loop to the nonlinear plant (sensor noise of ``plant``).
 
     Parameters

@@ -38,6 +38,13 @@ from mimo_cmp.plants.params import N_WALLS, N_ZONES, HeadParams
 
 NX = 15
 SL_P = slice(0, 4)
+#: Classical Runge-Kutta steps per 10 ms sample with which the truth is integrated (the simulator,
+#: the identification experiments and the time-optimal bound's replay): 3.33 ms steps against a
+#: fastest mode of about 9 ms. The error against DOP853 at tolerance 1e-12 is set by the first
+#: samples of a step, where the supply-flow limit switches inside a step and RK4 drops to first
+#: order there: 0.0030 kPa at 3 steps (0.0132 at 2, 0.0017 at 4; ``mimo-cmp run benchmark``),
+#: under a fifth of the sensor noise.
+SIM_SUBSTEPS = 3
 SL_VALVE = slice(4, 8)
 SL_CREEP = slice(8, 12)
 SL_WALL = slice(12, 15)

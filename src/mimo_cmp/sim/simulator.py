@@ -9,7 +9,8 @@ At every sample ``t_k = k dt``:
    hysteresis decide what the valves act on;
 4. the plant is integrated from ``t_k`` to ``t_k + dt`` with that command held
    (zero-order hold) by ``n_substeps`` classical Runge-Kutta steps (default
-   2, i.e. 5 ms at dt = 10 ms; the fastest plant mode is about 9 ms).
+   :data:`~mimo_cmp.plants.head.SIM_SUBSTEPS` = 3, i.e. 3.3 ms at dt = 10 ms; the fastest plant
+   mode is about 9 ms).
 
 Steps 1, 3 and 4 are done by an *engine* (:mod:`mimo_cmp.sim.engine`): generated C code
 compiled once per machine (the same equations as the NumPy code, no second copy), or NumPy
@@ -27,12 +28,13 @@ change the equations, held over the sample; the pad volume moves linearly within
 A batch of runs (different parameter sets and/or noise seeds) is simulated
 in one call: states have shape ``(B, 15)`` and the controller is stepped once per sample for
 the whole batch, never in a Python loop over runs; every run gives the same bits alone as in
-any batch. Accuracy of the default (measured against Radau at tol 1e-10, and tested):
-the pressure error stays below about 3e-4 kPa while the flow limits are
-inactive, and below about 1e-2 kPa (0.0015 psi, under the sensor noise of
-0.014 kPa) when random commands slam the valves and the flow clip makes the
-right-hand side non-smooth (RK4 drops to first order at the kink). Use
-``n_substeps=4`` or more for studies of the integrator itself.
+any batch. Accuracy of the default (measured against Radau at tol 1e-10, and tested in
+``tests/test_physics.py``): the pressure error stays below about 1.1e-4 kPa while the flow
+limits are inactive, and below about 2.5e-3 kPa (0.0004 psi, a sixth of the sensor noise of
+0.014 kPa) when random commands slam the valves and the flow clip makes the right-hand side
+non-smooth (RK4 drops to first order at the kink); against DOP853 at 1e-12 on the benchmark's
+closed-loop step, 3.0e-3 kPa (``mimo-cmp run benchmark``). Use ``n_substeps=4`` or more for
+studies of the integrator itself.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ import numpy as np
 
 from mimo_cmp import validation
 from mimo_cmp.plants.actuators import held_reading_inverse, saturate_command, sensor_errors
-from mimo_cmp.plants.head import SL_P, prepare, steady_state
+from mimo_cmp.plants.head import SIM_SUBSTEPS, SL_P, prepare, steady_state
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.sim.checks import check_run
 from mimo_cmp.sim.engine import EngineSetup, make_engine, rk4
@@ -99,7 +101,7 @@ def noise_matrix(seeds, n_steps, std):
     return out * std
 
 
-def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = 2, delay: int = 0,
+def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = SIM_SUBSTEPS, delay: int = 0,
              record_states: bool = False, progress=None, engine: str = "auto") -> SimResult:
     """Simulate the closed loop on the nonlinear head.
 
@@ -119,7 +121,7 @@ def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = 2, de
         lengths, or length 1 (then they are shared by every run). A run's seed also
         draws its sensor errors (:func:`~mimo_cmp.plants.actuators.sensor_errors`).
     n_substeps : int
-        RK4 steps per sample (default 2: 5 ms at dt = 10 ms).
+        RK4 steps per sample (default :data:`~mimo_cmp.plants.head.SIM_SUBSTEPS`, 3: 3.3 ms at dt = 10 ms).
     delay : int
         Computation delay, whole samples: the command computed at sample ``k`` reaches the
         D/A converter at sample ``k + delay`` (the valves hold the bumpless start command
