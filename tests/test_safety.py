@@ -8,6 +8,8 @@ within 200 ms; nominal runs never alarm and are bit-identical to the bare contro
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -19,6 +21,7 @@ from mimo_cmp.evaluation.table import SAFETY_TOLERANCE_PSI
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.registry import design_head, known_names, make, split_supervised
 from mimo_cmp.safety import FLAGS, Supervisor, SupervisorSettings, Thresholds, wall_allowances
+from mimo_cmp.sim.checks import SensorRangeWarning
 from mimo_cmp.sim.simulator import simulate
 from mimo_cmp.units import kpa_to_psi, psi_to_kpa
 
@@ -147,3 +150,107 @@ def test_detection_metrics_known_answer():
     assert metrics.detection_delay(res, 0.15) == pytest.approx(0.05)
     assert metrics.detection_delay(res, 0.15, zones=[3]) == pytest.approx(0.07)
     assert np.isinf(metrics.detection_delay(res, 0.35))
+
+
+# --- no false alarms over the Monte Carlo's plant spread (issue 13 acceptance) -----------------------------------
+
+#: (plant index, noise repetition) of the 200-plant Monte Carlo (seed 0) on which the supervised LQI alarmed before
+#: the observer started from the readings and the model-error allowance counted the walls' coupling: the residual
+#: of zone 2 or 4 (the zones squeezed by both stepping neighbours) crossed its slow threshold during the step
+MC_ALARMED = ((33, 0), (67, 0), (16, 1), (43, 1))
+
+
+def test_supervised_lqi_no_false_alarm_on_the_perturbed_plants_that_alarmed():
+    """The supervised LQI on the Monte Carlo's plants that alarmed (zone 2 or zone 4, 12-27 samples each, seeds
+    fixed): no detection and no intervention, on the simulator's integrator and on a finer one."""
+    from mimo_cmp.evaluation import montecarlo
+    from mimo_cmp.evaluation.perturb import plant_noise_seeds, sample_plants
+    from mimo_cmp.scenarios import REPEAT_SEED_STRIDE
+
+    plants = sample_plants(200, seed=0, nominal=TRUTH)
+    seeds = plant_noise_seeds(200, 0)
+    heads = [TRUTH.replace(head=plants[i].head) for i, _ in MC_ALARMED]
+    noise = [seeds[i] + REPEAT_SEED_STRIDE * k for i, k in MC_ALARMED]
+    sc = montecarlo.default_scenario()
+    for n_sub in (2, 3):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", SensorRangeWarning)  # a perturbed valve gain reaches past 100 kPa
+            res = simulate(heads, make("lqi+sup", HEAD, sc.dt), sc, seeds=noise, n_substeps=n_sub)
+        assert np.all(metrics.alarm_samples(res) == 0), (n_sub, metrics.alarm_samples(res))
+        assert np.all(metrics.alarm_samples(res, prefix=metrics.INTERVENTION_PREFIX) == 0)
+
+
+def test_observer_starts_from_the_readings_not_from_the_true_pressures():
+    """A sensor's zero error at the start of a run is the sensor's, not an innovation: the observer starts at
+    the readings (when they are within the sensor's accuracy of the held pressures), at the held pressures
+    otherwise (a reading further off is for the detector to judge)."""
+    sup = make("pi_paper_t2+sup", HEAD)
+    th = sup.thresholds
+    assert th.zero_error == pytest.approx(float(HEAD.sensor.offset_max)) and th.zero_error > 0
+    y0 = np.full((2, 4), psi_to_kpa(1.5))
+    u0 = y0 / np.asarray(HEAD.head.valve_gain)
+    err = np.array([0.9, -0.9, 0.5, 0.0]) * th.zero_error  # within the sensor's accuracy
+    y = y0 + err
+    y[1, 3] = y0[1, 3] + 10.0 * (th.zero_error + th.innovation)  # far outside it
+    sup.reset(y0=y0, u0=u0)
+    sup.step(y, y0)
+    yhat = sup._obs.output()
+    np.testing.assert_allclose(yhat[0], y[0], atol=1e-9)
+    np.testing.assert_allclose(yhat[1, :3], y[1, :3], atol=1e-9)
+    assert abs(yhat[1, 3] - y0[1, 3]) < 0.1 * abs(y[1, 3] - y0[1, 3])  # at y0 (its offset learning slowly)
+
+
+def test_wall_coupling_known_answer():
+    """The walls' coupling at equal pressures: ``P (wall_max / wall_psat) / (V + P compliance)`` per wall."""
+    from mimo_cmp.plants.head import prepare, steady_state
+    from mimo_cmp.safety.observer import wall_coupling
+
+    h = HEAD.head
+    prm = prepare(h)
+    p = psi_to_kpa(1.5)
+    x, _ = steady_state(np.full((1, 4), p), prm)
+    k = wall_coupling(np.array(x, dtype=float), prm)[0]
+    P = p + h.p_atm
+    V = np.asarray(h.volume) + np.asarray(h.compliance) * p + np.asarray(h.creep_gain) * p
+    stiff = np.asarray(h.wall_max) / np.asarray(h.wall_psat)
+    scale = P / (V + P * np.asarray(h.compliance))
+    np.testing.assert_allclose(k[1:, 0], stiff * scale[1:], rtol=1e-12)
+    np.testing.assert_allclose(k[:-1, 1], stiff * scale[:-1], rtol=1e-12)
+    assert k[0, 0] == 0.0 and k[3, 1] == 0.0
+
+
+# --- recovery of the supervised PI family after a valve fault (issue 13 acceptance) --------------------------------
+
+PI_FAMILY_SUP = ["pi_paper_t2+sup", "pi_tuned+sup", "static_decoupler+sup"]
+RECOVERY_FAULTS = [n for n in FAULTS if "valve_stick" in n or "supply" in n]
+
+
+@pytest.fixture(scope="module")
+def recovery_runs():
+    entries = [FAULTS[n] for n in RECOVERY_FAULTS]
+    out = {}
+    for name in PI_FAMILY_SUP:
+        res = simulate(TRUTH, make(name, HEAD), [e.scenario for e in entries])
+        out.update({(name, e.name): res[b] for b, e in enumerate(entries)})
+    return out
+
+
+@pytest.mark.parametrize("fault", RECOVERY_FAULTS)
+@pytest.mark.parametrize("name", PI_FAMILY_SUP)
+def test_supervised_pi_family_comes_back_after_a_valve_fault(recovery_runs, name, fault):
+    """Within 0.02 psi of the set point within 2 s of the fault's end (the valve's release, the supply's
+    return), on the reading, and on the true pressure within that band widened by the sensor's error band (as
+    tests/test_pi.py judges the bare PI); and the supervisor has handed every zone back by then."""
+    entry, res = FAULTS[fault], recovery_runs[(name, fault)]
+    sen = TRUTH.sensor
+    t_release = entry.params["fault_s"][1]
+    after = res.t >= t_release
+    assert res.t[-1] - t_release >= 2.0 - res.dt - 1e-9
+    sensor_band = kpa_to_psi(sen.offset_max + sen.span_max * np.max(res.r) + sen.drift_max * res.t[-1])
+    for signal, band in ((res.y, 0.02), (res.p, 0.02 + sensor_band)):
+        out = np.any(kpa_to_psi(np.abs(signal - res.r)) > band, axis=1) & after
+        last_out = res.t[np.nonzero(out)[0][-1]] if out.any() else t_release
+        assert last_out - t_release < 2.0 and not out[-1], f"{name}: last outside the band at {last_out:.2f} s"
+    t_back = min(t_release + 2.0, res.t[-10])  # handed back 2 s after the release (or for the last 0.1 s)
+    assert metrics.alarm_samples(res, t0=t_back) == 0
+    assert metrics.alarm_samples(res, prefix=metrics.INTERVENTION_PREFIX, t0=t_back) == 0

@@ -10,17 +10,26 @@ correction. Two quantities carry most tests:
 
 Over a window, ``D = sum(s)`` is the change of the reading the model cannot explain,
 ``P = sum(c)`` the change the commands should have caused, ``M = D + P`` the change measured and
-``TV = sum(|c|)`` how much the model moved; the window is exponential (time constant
+``TV = sum(g)`` how much the model moved; the window is exponential (time constant
 ``window_s``, the same weights for all four: a model error made during a move stays in
 proportion to the move after the model has stopped). The slow test compares the innovation
 ``nu = y - yp`` itself (the reading against the estimate, whose offset learns with
-``offset_tau_s``) with ``TVs``, the exponential sum of ``|c|`` over ``offset_tau_s``.
+``offset_tau_s``) with ``TVs``, the exponential sum of ``g`` over ``offset_tau_s``.
+
+``g`` is the scale of the model's error on the sample's change (the observer's ``gross``):
+``|c|`` plus what the neighbours' predicted changes did to the chamber through the shared walls
+(``k_ij |c_j|``, :func:`~mimo_cmp.safety.observer.wall_coupling`). The design head's error is
+relative to each physical cause of a change (the chamber's own valve and flow; the wall
+displacement a neighbour's move causes), not to their sum: a zone squeezed by both stepping
+neighbours while its own valve vents against them (a MIMO controller holding it) has a small net
+change made of two large ones, and a 15 % spread of the walls or volumes (the Monte Carlo's)
+then leaves a discrepancy far larger than ``model_error |c|``.
 
 The tests (each one a flag of :data:`DETECTIONS`; thresholds: :class:`~mimo_cmp.safety.settings.Thresholds`):
 
 ``det_dropout``   the reading is NaN, infinite, or at a rail of the sensor's range;
 ``det_range``     below the lowest physically possible gauge pressure;
-``det_rate``      a one-sample surprise no chamber can make: ``|s| > rate + model_error |c|``;
+``det_rate``      a one-sample surprise no chamber can make: ``|s| > rate + model_error g``;
 ``det_frozen``    ``frozen_n`` consecutive readings identical within half an A/D step (``frozen_n``
                   chosen from the noise and the A/D step so that a healthy reading of a steady
                   pressure does this with probability below ``p_false_frozen`` per sample);
@@ -167,9 +176,13 @@ class FaultDetector:
         self._filled[mask] = 0
 
     # --- one sample ----------------------------------------------------------------------------------------------
-    def step(self, y, yp, yhat_prev, r):
+    def step(self, y, yp, yhat_prev, r, gross=None):
         """Run every test on readings ``y`` (B, 4) kPa given the prediction ``yp``, the last estimate ``yhat_prev``
         and the set points ``r`` (B, 4) kPa.
+
+        ``gross`` (B, 4) kPa is the sum of the magnitudes of the terms that make the predicted change
+        (:func:`~mimo_cmp.safety.observer.gross_rate` over the sample; default ``|yp - yhat_prev|``): the
+        scale of the model's error, which the model-error allowances use.
 
         Returns
         -------
@@ -186,14 +199,15 @@ class FaultDetector:
         c = np.where(prev_ok, yp - yhat_prev, 0.0)
         dy = y0 - self._y_prev
         s = np.where(prev_ok, dy - c, 0.0)
+        g = np.abs(c) if gross is None else np.where(prev_ok, np.maximum(gross, np.abs(c)), 0.0)
         lam = self._lam
-        self._Ts = self._lam_slow * self._Ts + np.abs(c)
+        self._Ts = self._lam_slow * self._Ts + g
         self._De = lam * self._De + s
         self._Pe = lam * self._Pe + c
-        self._Te = lam * self._Te + np.abs(c)
+        self._Te = lam * self._Te + g
         self._filled = np.where(prev_ok, self._filled + 1, 0)
         # rate
-        rate = prev_ok & (np.abs(s) > th.rate + st.model_error * np.abs(c))
+        rate = prev_ok & (np.abs(s) > th.rate + st.model_error * g)
         # frozen: consecutive unchanged readings
         same = prev_ok & (np.abs(dy) <= 0.5 * th.q)
         self._same = np.where(same, self._same + 1, 0)

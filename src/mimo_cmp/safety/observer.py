@@ -13,7 +13,12 @@ chamber (kPa). Each sample:
    commands' doing alone). The offset absorbs static model errors (valve gain, hysteresis), so a
    chamber whose reading is replaced keeps the static correction it had. Untrusted readings are
    ignored: that zone runs open loop on its commands, still coupled to its neighbours through
-   the walls.
+   the walls. A zone whose *valve* is at fault (its reading trusted) is tracked: its chamber
+   pressure is set to the reading (``track``), since the commands say nothing of where it is.
+
+With each prediction the observer also gives ``gross`` (B, 4) kPa, the scale of its error on the
+sample's change: the chamber's own predicted change plus ``k_ij`` times each neighbour's
+(:func:`wall_coupling`), which the detector's model-error allowances use.
 
 The observer never sees the truth: only the readings and the commands. Everything is
 vectorised over the batch (arrays ``(B, 15)`` and ``(B, 4)``), no loop over runs.
@@ -26,7 +31,7 @@ import numpy as np
 from mimo_cmp.plants.actuators import Valve, saturate_command
 from mimo_cmp.plants.head import SL_P, SL_VALVE, dynamics, prepare, steady_state
 
-__all__ = ["HeadObserver", "rk4_step"]
+__all__ = ["HeadObserver", "rk4_step", "wall_coupling"]
 
 
 def rk4_step(x, u, prm, h, n):
@@ -43,6 +48,30 @@ def rk4_step(x, u, prm, h, n):
         k4 = dynamics(x + h * k3, u, prm)
         x = x + h6 * (k1 + 2.0 * (k2 + k3) + k4)
     return x
+
+
+def wall_coupling(x, prm):
+    """Instantaneous coupling of each chamber to its neighbours through their shared walls, ``(B, 4, 2)``.
+
+    ``k[..., i, 0]`` (inner neighbour) and ``k[..., i, 1]`` (outer neighbour): the change of
+    chamber ``i``'s pressure per change of that neighbour's pressure at constant flow into ``i``
+    (dimensionless), from the pressure equation of :mod:`mimo_cmp.plants.head`: a wall between
+    ``i`` and ``j`` takes ``dw = (wall_max / wall_psat) sech^2((p_i - p_j) / wall_psat) dp_j``
+    from ``i`` when ``j`` rises (at equilibrium of the wall's fast lag), which raises ``p_i`` by
+    ``P_i dw / (V_i + P_i compliance_i)``. 0 for the side without a neighbour.
+    """
+    p, lag = x[..., SL_P], x[..., 4:15]
+    t = np.tanh((p[..., 0:3] - p[..., 1:4]) * prm.inv_wall_psat)
+    stiff = prm.wall_max * prm.inv_wall_psat * (1.0 - t * t)  # (B, 3) cm^3/kPa
+    p_abs = p + prm.p_atm
+    volume = prm.volume + prm.compliance * p + lag[..., 4:8]
+    volume[..., 0:3] += lag[..., 8:11]
+    volume[..., 1:4] -= lag[..., 8:11]
+    scale = p_abs / (volume + p_abs * prm.compliance)  # kPa per cm^3
+    k = np.zeros(p.shape + (2,))
+    k[..., 1:4, 0] = stiff * scale[..., 1:4]
+    k[..., 0:3, 1] = stiff * scale[..., 0:3]
+    return k
 
 
 class HeadObserver:
@@ -100,7 +129,15 @@ class HeadObserver:
 
     def predict(self):
         """Advance one sample with the command last applied; returns the predicted readings (B, 4), kPa."""
-        self.x = rk4_step(self.x, self._valve.u_h, self.prm, self.dt / self.n_substeps, self.n_substeps)
+        x0 = self.x
+        self.x = rk4_step(x0, self._valve.u_h, self.prm, self.dt / self.n_substeps, self.n_substeps)
+        # the scale of the model's error on each chamber's change: its own change, plus what its
+        # neighbours' changes did to it through the walls (each with its own parameter errors)
+        c = np.abs(self.x[:, SL_P] - x0[:, SL_P])
+        k = wall_coupling(x0, self.prm)
+        self.gross = c.copy()
+        self.gross[:, 1:4] += k[:, 1:4, 0] * c[:, 0:3]
+        self.gross[:, 0:3] += k[:, 0:3, 1] * c[:, 1:4]
         return self.output()
 
     def output(self):
@@ -112,7 +149,7 @@ class HeadObserver:
         """Modelled valve outlet pressures (B, 4), kPa."""
         return self.x[:, SL_VALVE]
 
-    def correct(self, y, weight, learn=None, limit=None):
+    def correct(self, y, weight, learn=None, limit=None, track=None):
         """Correct with readings ``y`` (B, 4) kPa.
 
         Parameters
@@ -126,10 +163,21 @@ class HeadObserver:
         limit : (B, 4) ndarray, kPa, optional
             The offset learns from the innovation clipped to ``+-limit``: a large innovation is a
             suspect (a fault building up, to be detected), so the offset follows it only slowly.
+        track : (B, 4) bool ndarray, optional
+            Zones whose chamber pressure is set to the reading (injection 1, the offset kept): a
+            zone whose valve is at fault while its sensor is trusted. The commands say nothing of
+            where such a chamber is (its valve does not follow them), its reading does; so the model
+            stays with the chamber, each sample predicts what the commands would do from where the
+            chamber really is (the valve test keeps seeing a valve that does not follow), and when
+            the valve follows again the model agrees with the reading at once (no residual from an
+            open-loop estimate that ran away, and the fault clears as soon as the valve responds).
         """
         nu = np.where(weight > 0, y - self.output(), 0.0)
         nu = np.where(np.isfinite(nu), nu, 0.0)
-        self.x[:, SL_P] += (self.injection * weight) * nu
+        inj = self.injection * weight
+        if track is not None:
+            inj = np.where(track & (weight > 0), 1.0, inj)
+        self.x[:, SL_P] += inj * nu
         w_off = weight if learn is None else np.where(learn, weight, 0.0)
         nu_off = nu if limit is None else np.minimum(np.maximum(nu, -limit), limit)
         self.offset += (self.offset_gain * w_off) * nu_off

@@ -52,7 +52,9 @@ class SupervisorSettings:
         Time constant of the exponential window of the fast residual and valve tests.
     model_error : float
         Relative error the design model is allowed on a predicted change: every residual
-        threshold grows by ``model_error`` times how much the model moved over its window.
+        threshold grows by ``model_error`` times how much the model moved over its window
+        (the chamber's own predicted change plus its neighbours' through the walls:
+        :mod:`mimo_cmp.safety.detection`).
     static_error_v : float, V
         Static valve error tolerated between the model and the head (hysteresis, offset); times
         the valve gain it is the static part of the residual thresholds.
@@ -237,6 +239,11 @@ class Thresholds:
         agreement that clears a fault): ``n_sigma sigma + q + K static_error_v``.
     absorb : float, kPa
         Largest discrepancy attributed to the plant (``absorb_psi``).
+    zero_error : float, kPa
+        The sensor's zero error at the start of a run (its accuracy class, ``offset_max``).
+    span_error : float
+        Its relative span error (``span_max``): a reading may differ from the pressure by
+        ``zero_error + span_error |p|`` before any noise.
     window, noise_window, clear_n, hold_off_n, slow_n, absorb_n : int
         Samples.
     valve_gain : (4,) ndarray, kPa/V
@@ -262,6 +269,8 @@ class Thresholds:
     absorb: float
     absorb_n: int
     valve_gain: np.ndarray
+    zero_error: float = 0.0
+    span_error: float = 0.0
 
     @classmethod
     def from_plant(cls, plant, dt, settings: SupervisorSettings) -> "Thresholds":
@@ -288,7 +297,8 @@ class Thresholds:
                    noise_window=max(3, samples(settings.noise_window_s)), clear_n=samples(settings.clear_s),
                    hold_off_n=samples(settings.hold_off_s) if settings.hold_off_s > 0 else 0,
                    slow_n=samples(settings.offset_tau_s), absorb=float(psi_to_kpa(settings.absorb_psi)),
-                   absorb_n=samples(settings.absorb_s), valve_gain=gain)
+                   absorb_n=samples(settings.absorb_s), valve_gain=gain,
+                   zero_error=float(getattr(s, "offset_max", 0.0)), span_error=float(getattr(s, "span_max", 0.0)))
 
     def to_dict(self) -> dict:
         """Plain values for manifests and docs (kPa, samples)."""

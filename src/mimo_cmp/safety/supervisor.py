@@ -3,7 +3,8 @@
 Each sample, for every run of a batch at once:
 
 1. the **observer** (:class:`~mimo_cmp.safety.observer.HeadObserver`, the design head's
-   equations driven by the commands the supervisor applied) predicts the readings;
+   equations driven by the commands the supervisor applied, started from the first readings:
+   :meth:`Supervisor._start_readings`) predicts the readings;
 2. the **detector** (:class:`~mimo_cmp.safety.detection.FaultDetector`) validates every reading
    (dropout, range, rate, frozen, noise, model residual) and every valve (does its chamber
    follow the commands?), and keeps each zone's fault state;
@@ -14,10 +15,14 @@ Each sample, for every run of a batch at once:
      from it (a noisy reading is still used, weighted by ``(sigma / sigma_now)^2``);
    * the loop of a zone is **held** (``act_hold``) when its estimate is no longer trustworthy
      (its uncertainty bound ``gain_error |yhat - yhat_fault| + estimate_drift (t - t_fault)`` has
-     passed ``trust_kpa``, or its valve is at fault too), or when its valve alone does not
-     respond: the wrapped controller is then given the set point as the measurement of that
-     zone, so it neither acts on a zone it cannot trust nor winds up against a valve that does
-     not move;
+     passed ``trust_kpa``, or its valve is at fault too), or when its valve does not respond
+     (stuck, or every valve at once: the supply): the wrapped controller is then given the set
+     point as the measurement of that zone, so it neither acts on a zone it cannot trust nor
+     winds up against a valve that does not move (a loop that wound during a 0.5 s supply loss
+     comes back with an overshoot as large as its deficit was). While a valve is at fault its
+     zone's observer follows the (trusted) reading, so the hand-back is bumpless: the fault
+     clears as soon as the chamber follows its commands again, and the estimate then agrees with
+     the reading (no residual from an estimate that ran open loop on commands the valve ignored);
    * the **interlock** (:class:`~mimo_cmp.safety.interlock.Interlock`) clips every command whose
      target would take a wall differential or a chamber pressure past its limit
      (``act_interlock``). It is armed while any fault is detected and ``hold_off_s`` after (or
@@ -158,10 +163,31 @@ class Supervisor(Controller):
                              "a dropout of one sensor is supervised, no sensor at all is a wiring error")
         return y, r
 
+    def _start_readings(self, Y, y0):
+        """Where the observer starts: the first readings ``Y`` (B, 4) kPa, checked against the held pressures ``y0``.
+
+        The observer estimates what the *sensor* reads (pressure plus the sensor's static error),
+        so it starts from the readings: starting it from ``y0`` (the pressures the plant is held
+        at, which carry no sensor error) would show each sensor's zero and span error as an
+        innovation from the first sample on, up to ``offset_max + span_max |p|`` (0.2 kPa on the
+        default head: two thirds of the slow test's static threshold), on top of which any model
+        error during a move alarms. A first reading that is not finite or lies further from
+        ``y0`` than the sensor's accuracy allows (``offset_max + span_max |y0|``, plus the noise part
+        ``innovation``) is not taken: the observer starts there at ``y0`` and the detector judges
+        the reading.
+        """
+        if y0 is None:
+            return Y
+        y0 = np.broadcast_to(y0, Y.shape)
+        th = self.thresholds
+        accuracy = th.zero_error + th.span_error * np.abs(y0) + th.innovation
+        ok = np.isfinite(Y) & (np.abs(np.where(np.isfinite(Y), Y, 0.0) - y0) <= accuracy)
+        return np.where(ok, Y, y0)
+
     def _begin(self, Y):
         B = Y.shape[0]
         y0, u0 = self._start
-        y_init = Y if y0 is None else np.broadcast_to(y0, Y.shape)
+        y_init = self._start_readings(Y, y0)
         obs = HeadObserver(self.head, self.dt, injection=self.settings.injection,
                            offset_tau=self.settings.offset_tau_s)
         obs.start(y_init, None if u0 is None else np.broadcast_to(u0, Y.shape))
@@ -182,8 +208,11 @@ class Supervisor(Controller):
             raise ValueError(f"batch size changed from {self._det.shape[0]} to {Y.shape[0]} without reset()")
         obs, det, st = self._obs, self._det, self.settings
         yhat_prev = obs.output()
-        yp = obs.predict() if self._k > 0 else yhat_prev.copy()
-        det.step(Y, yp, yhat_prev, R)
+        if self._k > 0:
+            yp, gross = obs.predict(), obs.gross
+        else:
+            yp, gross = yhat_prev.copy(), np.zeros_like(yhat_prev)
+        det.step(Y, yp, yhat_prev, R, gross)
         if det.absorb.any():  # a discrepancy attributed to the plant: the model takes it in
             obs.absorb(Y, det.absorb)
         sensor, valve = det.sensor_fault, det.valve_fault
@@ -193,7 +222,8 @@ class Supervisor(Controller):
         weight = np.where(noisy_only, np.minimum(1.0, (self.thresholds.sigma / np.maximum(
             det.noise_level, 1e-12)) ** 2), weight)
         # the offset follows a large innovation only slowly: it may be a fault building up (a drift)
-        obs.correct(Y, weight, learn=~valve, limit=0.5 * det.slow_threshold)
+        # a zone whose valve is at fault (its reading trusted) is tracked: the model stays with the chamber
+        obs.correct(Y, weight, learn=~valve, limit=0.5 * det.slow_threshold, track=valve & ~sensor)
         yhat = obs.output()
         # trust of the estimates that replace readings
         new = sensor & (self._k_fault < 0)
@@ -202,7 +232,7 @@ class Supervisor(Controller):
         uncert = (st.gain_error * np.abs(yhat - self._y_fault)
                   + st.estimate_drift_kpa_s * (self._k - self._k_fault) * self.dt)
         trusted = sensor & (uncert <= st.trust_kpa) & ~valve
-        held = (sensor & ~trusted) | (valve & ~det.common)
+        held = (sensor & ~trusted) | valve
         replaced = sensor & trusted & ~held
         y_fed = np.where(replaced, yhat, Y)
         y_fed = np.where(held, R, y_fed)
