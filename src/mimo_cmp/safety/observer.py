@@ -103,6 +103,7 @@ class HeadObserver:
         self.n_substeps = int(n_substeps)
         self.x = None
         self.offset = None
+        self.gross = None  # (B, 4) kPa, set by predict(): the scale of the model's error on the sample's change
         self._valve = Valve(self.act)  # resolution and hysteresis, as the valves act
 
     @property
