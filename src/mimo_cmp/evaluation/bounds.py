@@ -17,11 +17,13 @@ import time
 import numpy as np
 
 from mimo_cmp import metrics
+from mimo_cmp.plants.head import SIM_SUBSTEPS
 
 __all__ = ["BOUND_SETTINGS", "time_optimal_bounds", "attach_bounds"]
 
-#: settings of the time-optimal bound (the function's defaults, recorded in the manifest)
-BOUND_SETTINGS = {"band_psi": metrics.DEFAULT_BAND_PSI, "n_max": 150}
+#: settings of the time-optimal bound (the function's defaults, recorded in the manifest and in the cache key: a
+#: bound computed with other RK4 sub-steps is not reused)
+BOUND_SETTINGS = {"band_psi": metrics.DEFAULT_BAND_PSI, "n_max": 150, "n_substeps": SIM_SUBSTEPS}
 
 
 def _bound_key(head, p0, r):
