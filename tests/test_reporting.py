@@ -201,3 +201,16 @@ def test_check_writable(tmp_path):
     bad = StudyContext("s", out_root=tmp_path / "blocked", verbose=False)
     with pytest.raises(InputValueError, match=r"^--out '.*blocked': cannot write the study folder"):
         bad.check_writable(option="--out")
+
+
+def test_manifest_names_the_commit_the_study_began_with(tmp_path, monkeypatch):
+    """A checkout that moves while a study runs (an editable install) is flagged, and the start commit kept."""
+    import mimo_cmp.reporting as reporting
+
+    monkeypatch.setattr(reporting, "git_commit", lambda path=None: "a" * 40)
+    ctx = StudyContext(name="t", out_root=tmp_path, verbose=False)
+    assert ctx.manifest()["git_commit"] == "a" * 40 and "warning" not in ctx.manifest()
+    monkeypatch.setattr(reporting, "git_commit", lambda path=None: "b" * 40)
+    m = ctx.manifest()
+    assert m["git_commit"] == "a" * 40 and m["git_commit_at_end"] == "b" * 40
+    assert "changed while the study ran" in m["warning"]

@@ -153,6 +153,8 @@ class StudyContext:
     files: list = field(default_factory=list)
     _t0: float = field(default_factory=time.perf_counter)
     _previous: dict | None = field(default=None, repr=False)
+    #: the commit when the study began: the code that ran (an editable install reads the checkout)
+    _commit0: str | None = field(default_factory=lambda: git_commit(), repr=False)
 
     @property
     def out_dir(self) -> Path:
@@ -298,11 +300,17 @@ class StudyContext:
         """The manifest as a dictionary."""
         from mimo_cmp import __version__
 
+        now = git_commit()
+        changed = {} if now == self._commit0 else {
+            "git_commit_at_end": now,
+            "warning": "the checkout changed while the study ran: the numbers come from the code of git_commit "
+                       "(modules are imported at the start; a module imported later may come from the newer code)"}
         return {
             "study": self.name,
             "package": "mimo_cmp",
             "version": __version__,
-            "git_commit": git_commit(),
+            "git_commit": self._commit0,
+            **changed,
             "command": self.argv,
             "seed": self.seed,
             "quick": self.quick,
