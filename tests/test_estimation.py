@@ -194,3 +194,46 @@ def test_held_disturbance_entries_keep_their_estimate_and_variance(disturbance, 
     np.testing.assert_allclose(IL @ P @ IL.T + L @ f.R @ L.T, IL @ P, rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="disturbance_weight"):
         f.correct(y, disturbance_weight=1.5)
+
+
+def _numpy_predict(f, u):
+    """The filter's prediction written out in NumPy (what :meth:`ExtendedKalmanFilter.predict` computed before it
+    became one generated call): covariance update (optimal gain, or Joseph form with the gain used), time update,
+    next gain."""
+    nx = f.model.nx
+    if f._d_weight is None:
+        P = f.P_prior - f.gain @ (f.H @ f.P_prior)
+    else:
+        L = f.gain.copy()
+        L[nx:] *= f._d_weight[:, None]
+        IL = np.eye(nx + 4) - L @ f.H
+        P = IL @ f.P_prior @ IL.T + L @ f.R @ L.T
+    z_next, Az = f._jacobian(f.x, np.asarray(u, float), f.d)
+    Pn = Az @ P @ Az.T + f.Q
+    Pn = 0.5 * (Pn + Pn.T)
+    PH = Pn @ f.H.T
+    return z_next[:nx], z_next[nx:], Pn, np.linalg.solve(f.H @ PH + f.R, PH.T).T
+
+
+@pytest.mark.parametrize("disturbance", ["output", "input"])
+@pytest.mark.parametrize("vm", [False, True])
+def test_generated_prediction_is_the_numpy_filter(disturbance, vm, dh, monkeypatch):
+    """The filter's prediction as one generated function (compiled, and on CasADi's VM with MIMO_CMP_NO_COMPILE=1)
+    gives the NumPy filter's prior, covariance and next gain to rounding (1e-12 relative), after a plain correction
+    and after one with disturbance weights below 1 (Joseph form), away from the steady covariance."""
+    if vm:
+        monkeypatch.setenv("MIMO_CMP_NO_COMPILE", "1")
+    pm = PredictionModel.head(dh, smooth_flow=0.5, disturbance=disturbance)
+    assert pm.filter_step().mode == ("vm" if vm else "compiled")
+    y0 = psi_to_kpa(np.array([1.0, 1.5, 0.5, 2.0]))
+    _, u0 = _head.steady_state(y0, dh.head)
+    f = _ekf(pm)
+    f.start(y0, u0)
+    f._set_gain(f.P_prior + 0.1 * np.eye(pm.nx + 4))
+    for weight in (1.0, [0.0, 0.5, 1.0, 0.25]):
+        f.correct(y0 + np.array([0.05, -0.03, 0.02, 0.04]), disturbance_weight=weight)
+        u = u0 + np.array([0.2, -0.1, 0.0, 0.3])
+        ref = _numpy_predict(f, u)
+        got = f.predict(u)[0], f.d_prior, f.P_prior, f.gain
+        for a, b in zip(got, ref):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())

@@ -280,3 +280,41 @@ def test_disturbance_hold_is_offset_free_and_leaves_events_alone(dh, default_pla
         RTINMPC(head=dh, disturbance_release=float("nan"))
     with pytest.raises(ValueError, match="hold_min_step"):
         RTINMPC(head=dh, hold_min_step=0.0)
+
+
+def test_step_runs_its_linear_algebra_on_one_blas_thread(rti):
+    """Inside a step the OpenBLAS libraries run one thread for this thread (the condensing and factorisation are
+    ~100 x 100: threads cost more than they save, docs/mpc.md); after it the previous setting is back."""
+    from mimo_cmp.codegen import SingleThreadedBLAS
+
+    blas = SingleThreadedBLAS()
+    if not blas.active:
+        pytest.skip("no OpenBLAS thread setting in this process")
+
+    def count():  # the calling thread's setting: set to 1, read the previous, put it back
+        n = [fn(1) for fn in blas._fns]
+        for fn, k in zip(blas._fns, n):
+            fn(k)
+        return n
+
+    outside = count()
+    for fn in blas._fns:
+        fn(2)
+    seen = []
+    step_member = rti._step_member
+
+    def spy(m, y, r):
+        seen.append(count())
+        return step_member(m, y, r)
+
+    rti._step_member = spy
+    try:
+        rti.reset(y0=np.full(4, 7.0), u0=np.full(4, 1.0))
+        rti.step(np.full(4, 7.0), np.full(4, 8.0))
+    finally:
+        del rti._step_member
+        after = count()
+        for fn, k in zip(blas._fns, outside):
+            fn(k)
+    assert seen == [[1] * len(blas._fns)]
+    assert after == [2] * len(blas._fns)

@@ -20,6 +20,11 @@ Environment:
 
 :meth:`CompiledFunction.raw` gives a direct ``ctypes`` caller of the compiled library with
 preallocated buffers, for a hot loop where the microseconds of CasADi's call overhead count.
+
+:class:`SingleThreadedBLAS` runs a block of small dense linear algebra (the real-time NMPC's
+condensing and factorisation: matrices of about 100 x 100) with one BLAS thread: OpenBLAS splits
+such products over threads whose synchronisation costs more than it saves, and on a loaded
+machine far more (``docs/mpc.md``: measured).
 """
 
 from __future__ import annotations
@@ -36,7 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CompiledFunction", "RawCall", "compile_function", "compiler", "cache_dir", "DEFAULT_FLAGS"]
+__all__ = ["CompiledFunction", "RawCall", "SingleThreadedBLAS", "compile_function", "compiler", "cache_dir",
+           "DEFAULT_FLAGS"]
 
 #: compiler flags: optimised, position independent, no fused multiply-add contraction (the compiled
 #: function then rounds as the VM and NumPy do, operation for operation)
@@ -220,3 +226,68 @@ class RawCall:
         """Evaluate with the current :attr:`inputs`; results in :attr:`outputs`."""
         if self._fn(self._arg, self._res, self._iw, self._w, 0) != 0:
             raise RuntimeError("the compiled function returned an error")
+
+
+def _openblas_thread_setters():
+    """``openblas_set_num_threads_local`` of every OpenBLAS library loaded in this process (NumPy's and SciPy's).
+
+    Found through ``/proc/self/maps`` (Linux); elsewhere, or with a BLAS that has no such function
+    (OpenBLAS before 0.3.27, MKL, Accelerate), none: :class:`SingleThreadedBLAS` then does nothing.
+    """
+    import scipy.linalg.blas  # noqa: F401 - load SciPy's BLAS (NumPy's is loaded with NumPy)
+
+    paths = []
+    try:
+        with open("/proc/self/maps") as fh:
+            for line in fh:
+                parts = line.split()
+                if len(parts) >= 6 and "openblas" in Path(parts[-1]).name.lower() and parts[-1] not in paths:
+                    paths.append(parts[-1])
+    except OSError:
+        return []
+    setters = []
+    for path in paths:
+        try:
+            fn = ctypes.CDLL(path).openblas_set_num_threads_local
+        except (OSError, AttributeError):
+            continue
+        fn.argtypes, fn.restype = [ctypes.c_int], ctypes.c_int
+        setters.append(fn)
+    return setters
+
+
+class SingleThreadedBLAS:
+    """Context manager: the calling thread's BLAS calls use one thread inside the block, as before after it.
+
+    OpenBLAS's thread-local setting (``openblas_set_num_threads_local``, returning the previous count)
+    of every OpenBLAS library loaded (NumPy's and SciPy's), so other threads are not affected and
+    the numbers are those of the threaded BLAS's single-thread path (the same kernels). Where that
+    function is not found the block runs unchanged (:attr:`active` is False). Entering and leaving
+    costs a microsecond or two.
+
+    Attributes
+    ----------
+    active : bool
+        Whether a thread setting was found.
+    """
+
+    _setters = None
+
+    def __init__(self):
+        if SingleThreadedBLAS._setters is None:
+            SingleThreadedBLAS._setters = _openblas_thread_setters()
+        self._fns = SingleThreadedBLAS._setters
+        self.active = bool(self._fns)
+        self._prev = []
+
+    def __reduce__(self):  # picklable (a controller sent to a worker): the worker finds its own libraries
+        return (SingleThreadedBLAS, ())
+
+    def __enter__(self):
+        self._prev = [fn(1) for fn in self._fns]
+        return self
+
+    def __exit__(self, *exc):
+        for fn, n in zip(self._fns, self._prev):
+            fn(n)
+        return False

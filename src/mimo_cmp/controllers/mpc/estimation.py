@@ -45,7 +45,8 @@ measurement noise ``R = r I``. It is split the way a real-time loop needs it:
   update ``P = (I - L H) P^-`` (the gain is the optimal one; the covariance is kept
   symmetric), the prediction
   ``z^- = [F(x, v); d]``, ``P^- = A_z P A_z' + Q`` with the Jacobian ``A_z`` at the
-  estimate, and the next gain ``L = P^- H' (H P^- H' + R)^{-1}``.
+  estimate, and the next gain ``L = P^- H' (H P^- H' + R)^{-1}``: one call of a generated
+  function (:class:`FilterStep`, compiled like the sensitivities, CasADi's VM without a compiler).
 
 The measurement is linear in ``z``, so on a linear model the filter is the linear Kalman
 filter, and its gain converges to the steady-state gain of the DARE
@@ -67,7 +68,7 @@ from mimo_cmp.plants import head as _head
 from mimo_cmp.plants.linear import LinearModel
 from mimo_cmp.plants.params import HeadParams, Plant
 
-__all__ = ["DISTURBANCE_MODELS", "ExtendedKalmanFilter", "PredictionModel", "StageEvaluator", "head_parameter_vector"]
+__all__ = ["DISTURBANCE_MODELS", "ExtendedKalmanFilter", "FilterStep", "PredictionModel", "StageEvaluator", "head_parameter_vector"]
 
 N_U = 4
 #: Disturbance models of :class:`PredictionModel`: a step on each measured pressure (kPa) or an
@@ -199,6 +200,116 @@ class StageEvaluator:
             xn = np.array(out[0]).T.copy()
             jt = np.array(out[1]).reshape(nx + N_U, nx * n, order="F").T.reshape(n, nx, nx + N_U).copy()
         return xn, jt[:, :, :nx], jt[:, :, nx:]
+
+
+class FilterStep:
+    """:meth:`ExtendedKalmanFilter.predict` as one generated function: covariance update, time update, next gain.
+
+    ``f(x, v, d, P_prior, L, w, joseph, q, R[, theta]) -> (x_next, P_prior_next, L_next)``: with ``L_w`` the gain
+    ``L`` with its disturbance rows scaled by ``w``, the covariance of the estimate is
+    ``P = P^- - L (H P^-)`` (``joseph = 0``, the optimal gain) or the Joseph form
+    ``(I - L_w H) P^- (I - L_w H)' + L_w R L_w'`` (``joseph = 1``); then the prediction
+    ``x_next = F(x, v)``, ``P^-_next = A_z P A_z' + Q`` (symmetrised) with the Jacobian ``A_z`` at the
+    estimate, and the next gain ``L_next = P^-_next H' (H P^-_next H' + R)^{-1}``; ``Q = diag(q)``. The
+    operations (and their order) of the NumPy filter it replaced, in one call; compiled with the system C
+    compiler, or on CasADi's VM when nothing compiles. The noise covariances are inputs, so one library
+    serves every tuning.
+
+    Parameters
+    ----------
+    model : PredictionModel
+
+    Attributes
+    ----------
+    mode : {"compiled", "vm"}
+    compiled : mimo_cmp.codegen.CompiledFunction
+    """
+
+    def __init__(self, model):
+        import casadi as ca
+
+        nx = model.nx
+        nz = nx + N_U
+        self.nx, self.nz = nx, nz
+        inp = model.disturbance == "input"
+        stage = model._stage_function()
+        H = ca.DM(np.hstack([model.C, model.Cd]))
+        x, v, d = ca.MX.sym("x", nx), ca.MX.sym("v", N_U), ca.MX.sym("d", N_U)
+        Pm, L = ca.MX.sym("P_prior", nz, nz), ca.MX.sym("L", nz, N_U)
+        wt, jos = ca.MX.sym("w", N_U), ca.MX.sym("joseph")
+        q, Rd = ca.MX.sym("q", nz), ca.MX.sym("R", N_U, N_U)
+        Qd = ca.diag(q)
+        ins = [x, v, d, Pm, L, wt, jos, q, Rd]
+        names = ["x", "v", "d", "P_prior", "L", "w", "joseph", "q", "R"]
+        args = [x, v]
+        if model._params is not None:
+            theta = ca.MX.sym("theta", model._params.size)
+            ins.append(theta)
+            names.append("theta")
+            args.append(theta)
+        P_opt = Pm - ca.mtimes(L, ca.mtimes(H, Pm))
+        Lw = ca.vertcat(L[:nx, :], L[nx:, :] * ca.repmat(wt, 1, N_U))
+        IL = ca.DM.eye(nz) - ca.mtimes(Lw, H)
+        P_jos = ca.mtimes(ca.mtimes(IL, Pm), IL.T) + ca.mtimes(ca.mtimes(Lw, Rd), Lw.T)
+        P = ca.if_else(jos, P_jos, P_opt)
+        xn, A, B = stage(*args)
+        Az = ca.blockcat([[A, B if inp else ca.MX(nx, N_U)], [ca.MX(N_U, nx), ca.MX.eye(N_U)]])
+        Pn = ca.mtimes(ca.mtimes(Az, P), Az.T) + Qd
+        Pn = 0.5 * (Pn + Pn.T)
+        PH = ca.mtimes(Pn, H.T)
+        # the gain through a 4 x 4 solve (an SX function: QR, generated inline)
+        Ss, Bs = ca.SX.sym("S", N_U, N_U), ca.SX.sym("B", N_U, nz)
+        gain_solve = ca.Function("kf_gain_solve", [Ss, Bs], [ca.solve(Ss, Bs)])
+        Ln = gain_solve(ca.mtimes(H, PH) + Rd, PH.T).T
+        tag = "_".join(str(q) for q in (model._key or ("lin", id(model)))).replace(".", "p").replace("-", "m")
+        f = ca.Function(f"mimo_ekf_{tag}", ins, [xn, ca.densify(Pn), ca.densify(Ln)], names,
+                        ["x_next", "P_prior_next", "L_next"])
+        self.source = f
+        self.compiled = compile_function(f)
+        self.mode = self.compiled.mode
+        self._params = None if model._params is None else np.asarray(model._params, dtype=float)
+
+    def describe(self) -> dict:
+        """For manifests: how the filter's prediction is evaluated (compiled or VM, and why)."""
+        return self.compiled.describe()
+
+    def caller(self, Q, R):
+        """``call(x, v, d, P_prior, L, w, joseph) -> (x_next, P_prior_next, L_next)`` for the process noise ``Q``
+        (diagonal, nz x nz) and measurement noise ``R`` (4 x 4), with its own buffers (fresh arrays are returned:
+        the filter keeps them)."""
+        nx, nz = self.nx, self.nz
+        q, R = np.ascontiguousarray(np.diag(Q), dtype=float), np.asarray(R, dtype=float)
+        if self.mode == "compiled":
+            from mimo_cmp.codegen import RawCall
+
+            raw = RawCall(self.compiled.library, self.compiled.function)
+            raw.inputs[7][:] = q
+            raw.inputs[8][:] = R.T.reshape(-1)
+            if self._params is not None:
+                raw.inputs[9][:] = self._params
+            i = raw.inputs
+            o = raw.outputs
+
+            def call(x, v, d, P, L, w, joseph):
+                i[0][:] = x
+                i[1][:] = v
+                i[2][:] = d
+                i[3][:] = P.T.reshape(-1)  # column-major
+                i[4][:] = L.T.reshape(-1)  # column-major
+                i[5][:] = w
+                i[6][0] = joseph
+                raw()
+                return o[0].copy(), o[1].reshape(nz, nz).copy(), o[2].reshape(N_U, nz).T.copy()
+
+            return call
+        fn = self.compiled.function
+        extra = [] if self._params is None else [self._params]
+
+        def call_vm(x, v, d, P, L, w, joseph):
+            xn, Pn, Ln = fn(x, v, d, P, L, w, float(joseph), q, R, *extra)
+            return np.asarray(xn).ravel(), np.asarray(Pn), np.asarray(Ln)
+
+        return call_vm
 
 
 class PredictionModel:
@@ -409,6 +520,26 @@ class PredictionModel:
         """The command ``v`` the model's valves see: ``u + d`` (input disturbance) or ``u``."""
         return u + d if self.disturbance == "input" else u
 
+    def _stage_function(self):
+        """``(x, v[, theta]) -> (F, dF/dx, dF/dv)`` of one stage, dense (a CasADi SX function)."""
+        import casadi as ca
+
+        x = ca.SX.sym("x", self.nx)
+        v = ca.SX.sym("v", N_U)
+        if self._params is not None:
+            theta = ca.SX.sym("theta", self._params.size)
+            xn, ins = self._builder(x, v, theta), [x, v, theta]
+        else:
+            xn, ins = self._builder(x, v), [x, v]
+        return ca.Function("stage_lin", ins, [xn, ca.densify(ca.jacobian(xn, x)), ca.densify(ca.jacobian(xn, v))])
+
+    def filter_step(self) -> FilterStep:
+        """The extended Kalman filter's covariance update and time update as one generated function
+        (:class:`FilterStep`, built once)."""
+        if "filter" not in self._evaluators:
+            self._evaluators["filter"] = FilterStep(self)
+        return self._evaluators["filter"]
+
     def evaluator(self, n) -> StageEvaluator:
         """The compiled sensitivities of ``n`` stages (built once per model and ``n``)."""
         n = validation.positive_int("n", n)
@@ -498,6 +629,8 @@ class ExtendedKalmanFilter:
         self.P_prior = self.gain = None
         self._u_last = None
         self._d_weight = None  # the disturbance rows' weights of the last correction (None: all 1)
+        self._ones = np.ones(N_U)
+        self._step = model.filter_step().caller(self.Q, self.R)  # predict(): one generated call
 
     def _jacobian(self, x, u, d):
         """``(z_next, A_z)`` at ``(x, u, d)``."""
@@ -557,7 +690,8 @@ class ExtendedKalmanFilter:
         e = self.innovation(y) if innovation is None else innovation
         dz = self.gain @ e
         nx = self.model.nx
-        if np.all(np.asarray(disturbance_weight) == 1.0):
+        if (isinstance(disturbance_weight, float) and disturbance_weight == 1.0) or np.all(
+                np.asarray(disturbance_weight) == 1.0):
             self._d_weight = None
         else:
             self._d_weight = validation.per_element("disturbance_weight", disturbance_weight, N_U, lo=0.0, hi=1.0)
@@ -570,18 +704,16 @@ class ExtendedKalmanFilter:
         return self.x, self.d
 
     def predict(self, u):
-        """Covariance update of the last correction, then the time update with the command ``u`` (4,) V."""
-        if self._d_weight is None:
-            P = self.P_prior - self.gain @ (self.H @ self.P_prior)  # (I - L H) P^-, L the optimal gain
-        else:  # the gain used (disturbance rows scaled): Joseph form (I - L H) P^- (I - L H)' + L R L'
-            L = self.gain.copy()
-            L[self.model.nx:] *= self._d_weight[:, None]
-            IL = self._I - L @ self.H
-            P = IL @ self.P_prior @ IL.T + L @ self.R @ L.T
+        """Covariance update of the last correction, then the time update with the command ``u`` (4,) V.
+
+        One call of the generated :class:`FilterStep`: ``P = (I - L H) P^-`` (the optimal gain) or, after a
+        correction with disturbance weights below 1, the Joseph form with the gain used; then
+        ``z^- = [F(x, v); d]``, ``P^- = A_z P A_z' + Q`` and the next gain.
+        """
         u = np.asarray(u, dtype=float)
         self._u_last = u
-        z_next, Az = self._jacobian(self.x, u, self.d)
-        nx = self.model.nx
-        self.x_prior, self.d_prior = z_next[:nx], z_next[nx:]
-        self._set_gain(Az @ P @ Az.T + self.Q)
+        held = self._d_weight is not None
+        xn, self.P_prior, self.gain = self._step(self.x, self.model.command(u, self.d), self.d, self.P_prior,
+                                                 self.gain, self._d_weight if held else self._ones, held)
+        self.x_prior, self.d_prior = xn, self.d.copy()
         return self.x_prior, self.d_prior

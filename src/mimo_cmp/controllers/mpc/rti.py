@@ -31,7 +31,10 @@ curvature is dropped), split in two phases:
   QP's Hessian factorised (Cholesky, LAPACK) and the QP transformed into DAQP's
   least-distance form ``min |w|^2 / 2  s.t.  dl <= M w <= du``. Everything the next QP
   needs is then affine in the estimator's correction ``[dx0; dd]`` and the set pressures
-  ``r``;
+  ``r``. The estimator's prediction is one call of generated code as well
+  (:class:`~mimo_cmp.controllers.mpc.estimation.FilterStep`), and the whole step runs its
+  linear algebra on one BLAS thread (:class:`~mimo_cmp.codegen.SingleThreadedBLAS`: about
+  100 x 100 matrices, for which threads cost more than they save);
 * **feedback** (when ``y_{k+1}`` arrives; the latency a real head sees): the estimator's
   correction (a prepared gain, then the estimate made physical: no chamber below the
   atmosphere), the bounds ``du, dl`` (one matrix-vector product), DAQP's dual active-set solve
@@ -73,7 +76,7 @@ so. The estimator keeps running.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from types import SimpleNamespace
 
 import numpy as np
@@ -81,6 +84,7 @@ from scipy.linalg import blas as _blas
 from scipy.linalg import lapack as _lapack
 
 from mimo_cmp import validation
+from mimo_cmp.codegen import SingleThreadedBLAS
 from mimo_cmp.units import psi_to_kpa
 from mimo_cmp.controllers.base import (
     Capabilities,
@@ -155,12 +159,13 @@ class RTIStepInfo(LoopedStepInfo):
 class _Member:
     """Per-run state: estimator, linearisation trajectory, prepared QP, last plan, warm start."""
 
-    __slots__ = ("M", "St", "Ub", "Xb", "age", "ekf", "last_qp", "plan", "prep", "r_last", "sense", "since_change",
-                 "slack", "t_feedback", "t_prep", "u_prev")
+    __slots__ = ("M", "St", "Ub", "Xb", "age", "ekf", "last_qp", "plan", "prep", "r_adm", "r_key", "r_last",
+                 "sense", "settled", "since_change", "slack", "t_feedback", "t_prep", "u_prev")
 
     def __init__(self):
         self.plan, self.age, self.sense, self.prep, self.slack = None, 0, None, None, np.nan
         self.r_last, self.since_change = None, np.full(N_U, np.inf)
+        self.r_key, self.r_adm, self.settled = None, None, False  # the last set pressures (bytes), their targets
         self.St = self.M = self.last_qp = None
         self.t_feedback = self.t_prep = 0.0
 
@@ -245,6 +250,7 @@ class RTINMPC(LoopedController):
         self.solver_settings = {**DEFAULT_DAQP_SETTINGS, **solver_settings}
         self.model = None
         self._refs = AdmissibleReferences(self.settings)
+        self._blas = SingleThreadedBLAS()
 
     # --- contract --------------------------------------------------------------------
     @classmethod
@@ -270,7 +276,10 @@ class RTINMPC(LoopedController):
                 "estimator": "extended Kalman filter, disturbance model " + self.settings.disturbance,
                 "disturbance_hold": {"hold_s": self.disturbance_hold, "release_s": self.disturbance_release,
                                      "min_step_kpa": self.hold_min_step},
-                "sensitivities": self._eval.describe(), "estimator_sensitivities": self.model.evaluator(1).describe()}
+                "sensitivities": self._eval.describe(), "estimator_sensitivities": self.model.evaluator(1).describe(),
+                "estimator_prediction": self.model.filter_step().describe(),
+                "blas": "one thread per step (OpenBLAS thread-local setting)" if self._blas.active else
+                        "as configured (no OpenBLAS thread setting found)"}
 
     def _designed(self) -> bool:
         return self.model is not None
@@ -297,13 +306,16 @@ class RTINMPC(LoopedController):
         nU = N_U * N
         self._N, self._nx, self._nU, self._n = N, nx, nU, nU + N_SLACK
         self._eval = pm.evaluator(N)
-        pm.evaluator(1)  # the estimator's, compiled now rather than at the first step
+        pm.evaluator(1)  # the estimator's start, compiled now rather than at the first step
+        pm.filter_step()  # the estimator's prediction, likewise
         q, ru, rdu = (np.asarray(v, dtype=float) for v in (s.q_y, s.r_u, s.r_du))
         self._qb = np.tile(q, N)
         self._rb = np.tile(ru, N)
         Dm = np.eye(nU) - np.eye(nU, k=-N_U)  # Delta U = Dm U - [u_prev; 0]
         self._HU_const = np.asfortranarray(2.0 * (np.diag(self._rb) + Dm.T @ (np.tile(rdu, N)[:, None] * Dm)))
         self._sqrt_qb = np.sqrt(self._qb)
+        self._qb2 = (2.0 * self._qb)[:, None]
+        self._C_first = bool(np.array_equal(pm.C, np.eye(N_U, nx)))
         self._DmS_first = 2.0 * (Dm.T[:, :N_U] * rdu[None, :])  # 2 Dm' Sb E: the u_prev term of the gradient
         Mr, m0, Md = pm.steady_maps()
         self._tMr, self._tm0, self._tMd = np.tile(Mr, (N, 1)), np.tile(m0, N), np.tile(Md, (N, 1))
@@ -350,6 +362,10 @@ class RTINMPC(LoopedController):
         self._inf_values[:, 0] = np.concatenate([np.full(int(self._hi_inf.sum()), _INF),
                                                  np.full(int(self._lo_inf.sum()), -_INF)])
         self._shift_rows = self._row_shift()
+        # condensing: the additive rows [dd; 1] per stage, and where B_j' goes in the (N + 1, w, nx) sensitivities
+        self._E = np.zeros((N, N_U + 1, nx))
+        j, r, col = np.meshgrid(np.arange(N), np.arange(N_U), np.arange(nx), indexing="ij")
+        self._St_B = ((j + 1) * self._w * nx + (nx + N_U + 1 + N_U * j + r) * nx + col).ravel()
         self._members = []
         return self
 
@@ -386,13 +402,18 @@ class RTINMPC(LoopedController):
         return m
 
     def step(self, y, r):
-        u = super().step(y, r)
-        info = self._info
+        """One sample (see :meth:`~mimo_cmp.controllers.base.Controller.step`), its linear algebra on one BLAS
+        thread (:class:`~mimo_cmp.codegen.SingleThreadedBLAS`: the matrices are small, and threads cost more than
+        they save)."""
+        with self._blas:
+            u = super().step(y, r)
         fb = np.array([m.t_feedback for m in self._members])
         pr = np.array([m.t_prep for m in self._members])
-        self._info = RTIStepInfo(**{f.name: getattr(info, f.name) for f in fields(LoopedStepInfo)},
-                                 feedback_time=float(fb.sum()), preparation_time=float(pr.sum()),
-                                 feedback_times=fb, preparation_times=pr)
+        info = object.__new__(RTIStepInfo)  # the base's info and the two phases, without the dataclass's checks
+        info.__dict__.update(self._info.__dict__)
+        info.__dict__.update(feedback_time=float(fb.sum()), preparation_time=float(pr.sum()), feedback_times=fb,
+                             preparation_times=pr)
+        self._info = info
         return u
 
     # --- preparation -------------------------------------------------------------------
@@ -427,21 +448,24 @@ class RTINMPC(LoopedController):
             m.M = np.zeros((self._m, self._n))
             m.M[:, nU:] = self._Ms
         St = m.St
-        cst = Fx - Xb[1:]
-        cst -= np.matmul(B, Ub[:, :, None])[:, :, 0]
         AT = A.transpose(0, 2, 1)
         BT = B.transpose(0, 2, 1)
-        inp = pm.disturbance == "input"
-        for j in range(N):
-            k = cu + N_U * j
+        # the rows [dd; 1] of each stage's additive term (B_j' for the input model, the gap c_j'), all stages at once
+        E = self._E
+        if pm.disturbance == "input":
+            E[:, :N_U] = BT
+        np.subtract(Fx, Xb[1:], out=E[:, N_U])
+        E[:, N_U] -= np.matmul(B, Ub[:, :, None])[:, :, 0]
+        St.reshape(-1)[self._St_B] = BT.reshape(-1)  # the rows of U_j in St[j + 1]: B_j' (not touched below)
+        for j in range(N):  # St[j + 1][:k] = St[j][:k] A_j' + [0; E_j; 0]
             nxt = St[j + 1]
-            np.matmul(St[j, :k], AT[j], out=nxt[:k])
-            if inp:
-                nxt[nx:c1] += BT[j]
-            nxt[c1] += cst[j]
-            nxt[k:k + N_U] = BT[j]
+            np.matmul(St[j, :cu + N_U * j], AT[j], out=nxt[:cu + N_U * j])
+            nxt[nx:cu] += E[j]
         # predicted outputs Y = y0c + Fxi [dx0; dd] + Gy U
-        Sy = np.matmul(St[1:], pm.C.T).transpose(0, 2, 1).reshape(N * N_U, w)
+        if self._C_first:  # C = [I 0] (the head's pressures): the first columns, no product
+            Sy = St[1:, :, :N_U].transpose(0, 2, 1).reshape(N * N_U, w)
+        else:
+            Sy = np.matmul(St[1:], pm.C.T).transpose(0, 2, 1).reshape(N * N_U, w)
         Sy[:, nx:c1] += self._tCd
         y0c = (Xb[1:] @ pm.C.T + (pm.Cd @ db + pm.y_off)).ravel()
         y0c += Sy[:, c1]
@@ -449,7 +473,7 @@ class RTINMPC(LoopedController):
         Gy = Sy[:, cu:]
         # Hessian (upper triangle, BLAS syrk) and gradient of the commands; the slacks' part is constant
         HU = _blas.dsyrk(2.0, Gy * self._sqrt_qb[:, None], beta=1.0, c=self._HU_const, trans=1, lower=0)
-        GQ2 = (2.0 * self._qb)[:, None] * Gy
+        GQ2 = self._qb2 * Gy
         ne = c1  # columns of the estimate's change
         g = np.empty((nU, 1 + ne + N_U))
         g[:, 0] = y0c @ GQ2 - self._rb2 * (self._tm0 + self._tMd @ db) - self._DmS_first @ m.u_prev
@@ -533,8 +557,13 @@ class RTINMPC(LoopedController):
         ekf = m.ekf
         # --- feedback: innovation, QP vectors, solve, first command
         x_prior, d_prior = ekf.x_prior, ekf.d_prior
-        r_adm, clipped = self._refs(r)
-        weight = self._disturbance_weight(m, r_adm)
+        key = r.tobytes()
+        same = key == m.r_key  # the set pressures of the last sample (the usual case): their targets again
+        if not same:
+            r_adm, clipped = self._refs(r)
+            m.r_key, m.r_adm = key, (np.array(r_adm), clipped)
+        r_adm, clipped = m.r_adm
+        weight = self._disturbance_weight(m, r_adm, same)
         # the gain was computed in the preparation; the estimate made physical
         x_hat, d_hat = ekf.correct(y, disturbance_weight=weight)
         xi = np.concatenate([x_hat - x_prior, d_hat - d_prior])
@@ -590,11 +619,14 @@ class RTINMPC(LoopedController):
         m.t_feedback, m.t_prep = t1 - t0, t2 - t1
         return MemberStep(u, status, fallback, iters, t2 - t0, slack, clipped)
 
-    def _disturbance_weight(self, m, r_adm):
+    def _disturbance_weight(self, m, r_adm, same=False):
         """Weight of each zone's disturbance correction this sample: 0 for :attr:`disturbance_hold` s after the
         zone's set pressure steps by :attr:`hold_min_step` or more, then rising linearly to 1 over
-        :attr:`disturbance_release` s."""
+        :attr:`disturbance_release` s. ``same``: the set pressures are the last sample's (no zone changes)."""
         if self.disturbance_hold == 0.0:  # no hold, no release: the plain EKF
+            return 1.0
+        if same and m.settled:  # no change, and every zone past its release (by more than a sample): weight 1
+            m.since_change += self.dt
             return 1.0
         if m.r_last is None:  # the first sample: a step where the set pressures are away from the start
             changed = np.abs(r_adm - self.model.output(m.ekf.x_prior, m.ekf.d_prior)) >= self.hold_min_step
@@ -604,6 +636,7 @@ class RTINMPC(LoopedController):
         m.since_change[changed] = 0.0
         t = m.since_change.copy()
         m.since_change += self.dt
+        m.settled = bool(t.min() > self.disturbance_hold + self.disturbance_release + self.dt)
         ramp = (t - self.disturbance_hold + self.dt) / (self.disturbance_release + self.dt)
         return np.clip(np.where(t < self.disturbance_hold, 0.0, ramp), 0.0, 1.0)
 
