@@ -193,13 +193,17 @@ def test_solver_failure_falls_back_to_hold(dh):
 
 
 def test_vm_fallback_gives_the_same_commands(dh, default_plant, monkeypatch):
-    """Without a compiler (MIMO_CMP_NO_COMPILE=1) the sensitivities run on CasADi's VM, say so, and the commands are
-    the compiled ones (the generated code rounds as the VM does)."""
+    """Without a compiler (MIMO_CMP_NO_COMPILE=1) the sensitivities and the estimator's prediction run on CasADi's VM,
+    say so, and the commands are the compiled ones (the generated code rounds as the VM does)."""
     sc = Scenario.step_psi(before_psi=[1.0] * 4, after_psi=[1.2, 1.3, 1.3, 1.2], duration=0.2, seed=1)
-    a = simulate(default_plant, RTINMPC(head=dh, horizon=N).design(), sc)
+    compiled = RTINMPC(head=dh, horizon=N).design()
+    a_info = compiled.design_info()
+    a = simulate(default_plant, compiled, sc)
     monkeypatch.setenv("MIMO_CMP_NO_COMPILE", "1")
     c = RTINMPC(head=dh, horizon=N).design()
-    assert c.design_info()["sensitivities"]["mode"] == "vm"
+    info = c.design_info()
+    assert info["sensitivities"]["mode"] == "vm" and info["estimator_prediction"]["mode"] == "vm"
+    assert a_info["estimator_prediction"]["mode"] == "compiled"
     b = simulate(default_plant, c, sc)
     np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-12)
 
