@@ -387,6 +387,8 @@ def rti_qp_table(plant, *, horizon=20, duration=4.0, seed=0):
     The condensed QPs of one closed-loop run (speed scenario) are solved again, each split the way
     the real-time scheme needs it: what can be done before the measurement (``prepare_*``: the
     matrices change every sample) and what must wait for it (``feedback_*``: new vectors, the solve).
+    Each replay runs on one BLAS thread, as the controller's step does
+    (:class:`~mimo_cmp.codegen.SingleThreadedBLAS`).
 
     * ``daqp, least-distance form (the RTI's)``: Cholesky and triangular inverse (LAPACK) and the
       rows ``A R^{-1}`` (one BLAS product here; the controller uses the rows' structure) before;
@@ -408,6 +410,7 @@ def rti_qp_table(plant, *, horizon=20, duration=4.0, seed=0):
     import scipy.sparse as sp
     from scipy.linalg import lapack
 
+    from mimo_cmp.codegen import SingleThreadedBLAS
     from mimo_cmp.controllers.mpc.osqp_backend import OSQPBackend
 
     ctrl, qps = _rti_qps(plant, horizon, duration, seed)
@@ -415,14 +418,17 @@ def rti_qp_table(plant, *, horizon=20, duration=4.0, seed=0):
     big = 1e30
     rows = []
 
+    blas = SingleThreadedBLAS()  # as in the controller's step: one BLAS thread for these small matrices
+
     def run(name, prepare, feedback):
         prep_t, fb_t, iters, dev, fails = [], [], [], [], 0
         for q in qps:
-            t0 = time.perf_counter()
-            state = prepare(q)
-            t1 = time.perf_counter()
-            u, it = feedback(q, state)
-            t2 = time.perf_counter()
+            with blas:
+                t0 = time.perf_counter()
+                state = prepare(q)
+                t1 = time.perf_counter()
+                u, it = feedback(q, state)
+                t2 = time.perf_counter()
             prep_t.append(t1 - t0)
             fb_t.append(t2 - t1)
             iters.append(it)
