@@ -193,13 +193,17 @@ def test_solver_failure_falls_back_to_hold(dh):
 
 
 def test_vm_fallback_gives_the_same_commands(dh, default_plant, monkeypatch):
-    """Without a compiler (MIMO_CMP_NO_COMPILE=1) the sensitivities run on CasADi's VM, say so, and the commands are
-    the compiled ones (the generated code rounds as the VM does)."""
+    """Without a compiler (MIMO_CMP_NO_COMPILE=1) the sensitivities and the estimator's prediction run on CasADi's VM,
+    say so, and the commands are the compiled ones (the generated code rounds as the VM does)."""
     sc = Scenario.step_psi(before_psi=[1.0] * 4, after_psi=[1.2, 1.3, 1.3, 1.2], duration=0.2, seed=1)
-    a = simulate(default_plant, RTINMPC(head=dh, horizon=N).design(), sc)
+    compiled = RTINMPC(head=dh, horizon=N).design()
+    a_info = compiled.design_info()
+    a = simulate(default_plant, compiled, sc)
     monkeypatch.setenv("MIMO_CMP_NO_COMPILE", "1")
     c = RTINMPC(head=dh, horizon=N).design()
-    assert c.design_info()["sensitivities"]["mode"] == "vm"
+    info = c.design_info()
+    assert info["sensitivities"]["mode"] == "vm" and info["estimator_prediction"]["mode"] == "vm"
+    assert a_info["estimator_prediction"]["mode"] == "compiled"
     b = simulate(default_plant, c, sc)
     np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-12)
 
@@ -280,3 +284,41 @@ def test_disturbance_hold_is_offset_free_and_leaves_events_alone(dh, default_pla
         RTINMPC(head=dh, disturbance_release=float("nan"))
     with pytest.raises(ValueError, match="hold_min_step"):
         RTINMPC(head=dh, hold_min_step=0.0)
+
+
+def test_step_runs_its_linear_algebra_on_one_blas_thread(rti):
+    """Inside a step the OpenBLAS libraries run one thread for this thread (the condensing and factorisation are
+    ~100 x 100: threads cost more than they save, docs/mpc.md); after it the previous setting is back."""
+    from mimo_cmp.codegen import SingleThreadedBLAS
+
+    blas = SingleThreadedBLAS()
+    if not blas.active:
+        pytest.skip("no OpenBLAS thread setting in this process")
+
+    def count():  # the calling thread's setting: set to 1, read the previous, put it back
+        n = [fn(1) for fn in blas._fns]
+        for fn, k in zip(blas._fns, n):
+            fn(k)
+        return n
+
+    outside = count()
+    for fn in blas._fns:
+        fn(2)
+    seen = []
+    step_member = rti._step_member
+
+    def spy(m, y, r):
+        seen.append(count())
+        return step_member(m, y, r)
+
+    rti._step_member = spy
+    try:
+        rti.reset(y0=np.full(4, 7.0), u0=np.full(4, 1.0))
+        rti.step(np.full(4, 7.0), np.full(4, 8.0))
+    finally:
+        del rti._step_member
+        after = count()
+        for fn, k in zip(blas._fns, outside):
+            fn(k)
+    assert seen == [[1] * len(blas._fns)]
+    assert after == [2] * len(blas._fns)
