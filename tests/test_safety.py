@@ -254,3 +254,20 @@ def test_supervised_pi_family_comes_back_after_a_valve_fault(recovery_runs, name
     t_back = min(t_release + 2.0, res.t[-10])  # handed back 2 s after the release (or for the last 0.1 s)
     assert metrics.alarm_samples(res, t0=t_back) == 0
     assert metrics.alarm_samples(res, prefix=metrics.INTERVENTION_PREFIX, t0=t_back) == 0
+
+
+def test_supervisor_lets_the_loops_ride_out_a_supply_drop():
+    """A 30 % supply drop is a plant event the loops must answer: the supervisor detects it (common mode) but
+    does not hold the loops, so the supervised paper's PI comes back like the bare one. Holding every zone on a
+    common-mode valve fault (tried) left the chambers at 70 % of the set point: event IAE x80, never back.
+    Measured: bare 0.046 psi s, supervised 0.051 (+10 %), both back 0.28 s after the drop."""
+    entry = next(e for e in S.suite(seed=0) if e.name == "dist_supply_drop")
+    bare = simulate(TRUTH, make("pi_paper_t2", HEAD), entry.scenario)
+    sup = simulate(TRUTH, make("pi_paper_t2+sup", HEAD), entry.scenario)
+    t0 = entry.scenario.events[0].t_start  # the drop, s
+    assert metrics.alarm_samples(sup, t0=t0) > 0  # detected
+    iae_bare = float(np.sum(metrics.iae(bare, t0=t0)))
+    iae_sup = float(np.sum(metrics.iae(sup, t0=t0)))
+    assert iae_sup <= 1.5 * iae_bare, (iae_sup, iae_bare)
+    # back within 0.02 psi of the set point by the end, on every zone
+    assert np.all(kpa_to_psi(np.abs(sup.y[-10:] - sup.r[-10:])) < 0.02)

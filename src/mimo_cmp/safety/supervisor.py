@@ -15,11 +15,14 @@ Each sample, for every run of a batch at once:
      from it (a noisy reading is still used, weighted by ``(sigma / sigma_now)^2``);
    * the loop of a zone is **held** (``act_hold``) when its estimate is no longer trustworthy
      (its uncertainty bound ``gain_error |yhat - yhat_fault| + estimate_drift (t - t_fault)`` has
-     passed ``trust_kpa``, or its valve is at fault too), or when its valve does not respond
-     (stuck, or every valve at once: the supply): the wrapped controller is then given the set
-     point as the measurement of that zone, so it neither acts on a zone it cannot trust nor
-     winds up against a valve that does not move (a loop that wound during a 0.5 s supply loss
-     comes back with an overshoot as large as its deficit was). While a valve is at fault its
+     passed ``trust_kpa``, or its valve is at fault too), or when its valve alone does not
+     respond: the wrapped controller is then given the set point as the measurement of that
+     zone, so it neither acts on a zone it cannot trust nor winds up against a valve that does
+     not move. Every valve at once (a common-mode fault: the supply) is *not* held: a supply that
+     drops by 30 % still answers a larger command, and holding the loops there leaves every
+     chamber at 70 % of its set point for as long as the drop lasts (event IAE x80 on
+     ``dist_supply_drop``, never back); a loop that acts through a total loss winds up instead,
+     bounded by its own anti-wind-up (the PI's hold range). While a valve is at fault its
      zone's observer follows the (trusted) reading, so the hand-back is bumpless: the fault
      clears as soon as the chamber follows its commands again, and the estimate then agrees with
      the reading (no residual from an estimate that ran open loop on commands the valve ignored);
@@ -232,7 +235,7 @@ class Supervisor(Controller):
         uncert = (st.gain_error * np.abs(yhat - self._y_fault)
                   + st.estimate_drift_kpa_s * (self._k - self._k_fault) * self.dt)
         trusted = sensor & (uncert <= st.trust_kpa) & ~valve
-        held = (sensor & ~trusted) | valve
+        held = (sensor & ~trusted) | (valve & ~det.common)
         replaced = sensor & trusted & ~held
         y_fed = np.where(replaced, yhat, Y)
         y_fed = np.where(held, R, y_fed)
