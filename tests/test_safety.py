@@ -271,3 +271,15 @@ def test_supervisor_lets_the_loops_ride_out_a_supply_drop():
     assert iae_sup <= 1.5 * iae_bare, (iae_sup, iae_bare)
     # back within 0.02 psi of the set point by the end, on every zone
     assert np.all(kpa_to_psi(np.abs(sup.y[-10:] - sup.r[-10:])) < 0.02)
+
+
+def test_supervised_mpc_keeps_the_walls_through_a_supply_loss():
+    """The linear MPC acts through the 0.5 s supply loss (a common-mode fault is not held), its disturbance
+    estimate learns the loss, and its recovery overshoots: the interlock, armed hold_off_s = 1 s past the fault,
+    keeps every wall within its allowance + 0.05 psi (0.5 s of hold-off let it pass by 0.105 psi)."""
+    from mimo_cmp.evaluation.table import compare, safety_table
+
+    table, _, _, _ = compare(["mpc_daqp", "mpc_daqp+sup"], [FAULTS["fault_supply_loss"]])
+    row = safety_table(table).iloc[0]
+    assert row["dp_excess_bare_psi"] > SAFETY_TOLERANCE_PSI  # the bare MPC does pass its allowance (0.19 psi)
+    assert row["dp_excess_sup_psi"] <= SAFETY_TOLERANCE_PSI and bool(row["safe"]), row.to_dict()

@@ -89,7 +89,10 @@ class SupervisorSettings:
     absorb_s : float, s
         How long it must have stopped growing.
     hold_off_s : float, s
-        The interlock stays armed this long after the last detection has cleared.
+        The interlock stays armed this long after the last detection has cleared (1 s: a loop
+        that acted through a fault carries its wind-up into the recovery; after the 0.5 s supply
+        loss the linear MPC's overshoot peaks 0.6 s after the fault has cleared, and passed its
+        wall allowance by 0.1 psi with 0.5 s).
     margin_dp_psi, margin_p_psi : float, psi
         The interlock keeps the estimated wall differentials this far inside their allowance
         and the chamber pressures this far below ``p_max``.
@@ -118,7 +121,7 @@ class SupervisorSettings:
     estimate_drift_kpa_s: float = 0.1
     absorb_psi: float = 0.15
     absorb_s: float = 0.5
-    hold_off_s: float = 0.5
+    hold_off_s: float = 1.0
     margin_dp_psi: float = 0.02
     margin_p_psi: float = 0.05
     headroom: float = 1.0

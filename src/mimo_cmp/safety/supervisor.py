@@ -21,8 +21,9 @@ Each sample, for every run of a batch at once:
      not move. Every valve at once (a common-mode fault: the supply) is *not* held: a supply that
      drops by 30 % still answers a larger command, and holding the loops there leaves every
      chamber at 70 % of its set point for as long as the drop lasts (event IAE x80 on
-     ``dist_supply_drop``, never back); a loop that acts through a total loss winds up instead,
-     bounded by its own anti-wind-up (the PI's hold range). While a valve is at fault its
+     ``dist_supply_drop``, never back); a loop that acts through a total loss winds up instead
+     (bounded by its own anti-wind-up), and the interlock, armed ``hold_off_s`` = 1 s past the
+     fault, keeps its recovery inside the wall allowances. While a valve is at fault its
      zone's observer follows the (trusted) reading, so the hand-back is bumpless: the fault
      clears as soon as the chamber follows its commands again, and the estimate then agrees with
      the reading (no residual from an estimate that ran open loop on commands the valve ignored);
