@@ -283,3 +283,15 @@ def test_supervised_mpc_keeps_the_walls_through_a_supply_loss():
     row = safety_table(table).iloc[0]
     assert row["dp_excess_bare_psi"] > SAFETY_TOLERANCE_PSI  # the bare MPC does pass its allowance (0.19 psi)
     assert row["dp_excess_sup_psi"] <= SAFETY_TOLERANCE_PSI and bool(row["safe"]), row.to_dict()
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 13 not met on the comparison's own noise seed: the supervised paper's PI finds the 0.5 psi/s drift of "
+    "chamber 3 0.22 s after it starts on the suite's seed for that scenario (0.19 s on seed 0, which "
+    "test_fault_detected_in_time_and_walls_kept uses). On the suite's seed it was 0.19 s before the Monte Carlo "
+    "false-alarm fix (the observer's start and the wall-coupling allowance); without the allowance seed 0 gives "
+    "0.17 s. Strict: a sharper slow test turns this into a failure to remove the mark"))
+def test_drift_detected_within_200_ms_on_the_comparisons_seed():
+    entry = next(e for e in S.suite(seed=0) if e.name == "fault_sensor_drift_c3")
+    res = simulate(TRUTH, make("pi_paper_t2+sup", HEAD), entry.scenario)
+    assert safety_counts(res, entry.t_event)["detect_delay_s"] <= DELAY_LIMIT_S[entry.name] + 1e-9
