@@ -8,6 +8,7 @@ within 200 ms; nominal runs never alarm and are bit-identical to the bare contro
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -70,6 +71,9 @@ def test_thresholds_follow_the_sensor_noise():
     # the noise-driven parts scale with sigma: innovation = n sigma + q + static
     assert th3.innovation - th.innovation == pytest.approx(st.n_sigma * 2.0 * th.sigma)
     assert th3.residual > th.residual and th3.noise > th.noise
+    # the slow test's base is the noise of a difference, without the static valve error the offset learns
+    assert th.slow == pytest.approx(st.n_sigma * np.sqrt(2.0) * th.sigma + 2.0 * th.q)
+    assert th3.slow - th.slow == pytest.approx(st.n_sigma * np.sqrt(2.0) * 2.0 * th.sigma)
     assert th.residual > st.n_sigma * th.sigma  # at least n_sigma standard deviations
     with pytest.raises(ValueError, match="n_sigma"):
         SupervisorSettings(n_sigma=0.0)
@@ -285,13 +289,13 @@ def test_supervised_mpc_keeps_the_walls_through_a_supply_loss():
     assert row["dp_excess_sup_psi"] <= SAFETY_TOLERANCE_PSI and bool(row["safe"]), row.to_dict()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 13 not met on the comparison's own noise seed: the supervised paper's PI finds the 0.5 psi/s drift of "
-    "chamber 3 0.22 s after it starts on the suite's seed for that scenario (0.19 s on seed 0, which "
-    "test_fault_detected_in_time_and_walls_kept uses). On the suite's seed it was 0.19 s before the Monte Carlo "
-    "false-alarm fix (the observer's start and the wall-coupling allowance); without the allowance seed 0 gives "
-    "0.17 s. Strict: a sharper slow test turns this into a failure to remove the mark"))
-def test_drift_detected_within_200_ms_on_the_comparisons_seed():
+@pytest.mark.parametrize("name", ["pi_paper_t2+sup", "lqi+sup"])
+def test_drift_detected_within_200_ms_on_several_noise_seeds(name):
+    """The slowest finders of the 0.5 psi/s drift (the paper's PI and LQI, whose loops follow the drifting
+    reading most gently) find it within 200 ms on the comparison's own noise seed for the scenario and on
+    four others. With the static valve error in the slow test's base it took 0.22 s on the suite's seed."""
     entry = next(e for e in S.suite(seed=0) if e.name == "fault_sensor_drift_c3")
-    res = simulate(TRUTH, make("pi_paper_t2+sup", HEAD), entry.scenario)
-    assert safety_counts(res, entry.t_event)["detect_delay_s"] <= DELAY_LIMIT_S[entry.name] + 1e-9
+    scenarios = [entry.scenario] + [dataclasses.replace(entry.scenario, seed=s) for s in (0, 1, 7, 12345)]
+    res = simulate(TRUTH, make(name, HEAD), scenarios)
+    delays = [safety_counts(res[b], entry.t_event)["detect_delay_s"] for b in range(len(scenarios))]
+    assert max(delays) <= DELAY_LIMIT_S[entry.name] + 1e-9, delays

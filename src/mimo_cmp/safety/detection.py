@@ -36,7 +36,7 @@ The tests (each one a flag of :data:`DETECTIONS`; thresholds: :class:`~mimo_cmp.
 ``det_noise``     the noise level too high: more than half of the last ``noise_window`` second
                   differences of the innovation exceed ``noise`` (a median test, counted);
 ``det_residual``  the reading left the model: ``|D| > residual + model_error TV`` (abrupt), or
-                  ``|nu| > innovation + model_error TVs`` (slow: drifts);
+                  ``|nu| > slow + model_error TVs`` (slow: drifts);
 ``det_valve``     the same alarm when the chamber did not follow the commands: it moved by less
                   than ``valve_response`` of the model's change ``P`` in that direction, and the
                   reading is short of its set point in the direction the commands push, and did not
@@ -136,7 +136,9 @@ class FaultDetector:
         self._alarm_prev = np.zeros(shape, dtype=bool)
         self.k = 0
         self.noise_level = np.full(shape, thresholds.sigma)
-        self.slow_threshold = np.full(shape, thresholds.innovation)
+        self.slow_threshold = np.full(shape, thresholds.slow)
+        #: (B, 4) kPa: the largest innovation the observer's offset learns from at once (the supervisor clips at half)
+        self.learn_limit = np.full(shape, thresholds.innovation)
         self._nu_ref = np.zeros(shape)
         self._alarm = np.zeros(shape, dtype=bool)
         self._still = np.zeros(shape, dtype=int)
@@ -231,7 +233,8 @@ class FaultDetector:
         M = D + P
         enough = self._filled >= 2
         thr = th.residual + st.model_error * TV
-        self.slow_threshold = th.innovation + st.model_error * self._Ts
+        self.slow_threshold = th.slow + st.model_error * self._Ts
+        self.learn_limit = th.innovation + st.model_error * self._Ts
         r_short = np.abs(D) / thr
         level = np.where(enough, np.maximum(r_short, np.abs(nu_ok) / self.slow_threshold), 0.0)
         # isolation: the valve if the commands moved the model while the chamber did not follow (it moved by less

@@ -238,8 +238,16 @@ class Thresholds:
         ``n_sigma sqrt(2) sigma + 2 q + K static_error_v`` (a change is the difference of two noisy
         readings).
     innovation : float, kPa
-        Static part of the thresholds on one reading against the estimate (the slow residual, the
-        agreement that clears a fault): ``n_sigma sigma + q + K static_error_v``.
+        Static part of the thresholds on one reading against the estimate (the agreement that
+        clears a fault, the clip of the offset's learning): ``n_sigma sigma + q + K static_error_v``.
+    slow : float, kPa
+        Static part of the slow residual (drifts): ``n_sigma sqrt(2) sigma + 2 q``, the noise of a
+        reading against an estimate whose offset was learnt from earlier readings. It carries no
+        static valve error: the observer starts at the readings and its offset learns the static
+        model error (``offset_tau_s``); what a move does to the model's error is the test's
+        ``model_error`` part. (With the static part the drift of ``fault_sensor_drift_c3`` was
+        found 0.22-0.24 s after it started; without it 0.12-0.18 s, while the largest test ratio
+        over the 200-plant Monte Carlo x 3 noise seeds went from 0.68 to 0.74: docs/safety.md.)
     absorb : float, kPa
         Largest discrepancy attributed to the plant (``absorb_psi``).
     zero_error : float, kPa
@@ -264,6 +272,7 @@ class Thresholds:
     noise: float
     residual: float
     innovation: float
+    slow: float
     window: int
     noise_window: int
     clear_n: int
@@ -296,7 +305,7 @@ class Thresholds:
         m, p = frozen_window(sigma, q, settings.p_false_frozen, samples(settings.frozen_max_window_s) + 1)
         return cls(sigma=sigma, q=q, rail_lo=s.p_min + 0.5 * q, rail_hi=s.p_max - 0.5 * q,
                    range_lo=-(wall_pull + noise_inc), rate=rate, frozen_n=m, frozen_p=p, noise=noise,
-                   residual=residual, innovation=innovation, window=max(2, samples(settings.window_s)),
+                   residual=residual, innovation=innovation, slow=noise_inc, window=max(2, samples(settings.window_s)),
                    noise_window=max(3, samples(settings.noise_window_s)), clear_n=samples(settings.clear_s),
                    hold_off_n=samples(settings.hold_off_s) if settings.hold_off_s > 0 else 0,
                    slow_n=samples(settings.offset_tau_s), absorb=float(psi_to_kpa(settings.absorb_psi)),

@@ -174,7 +174,7 @@ class Supervisor(Controller):
         so it starts from the readings: starting it from ``y0`` (the pressures the plant is held
         at, which carry no sensor error) would show each sensor's zero and span error as an
         innovation from the first sample on, up to ``offset_max + span_max |p|`` (0.2 kPa on the
-        default head: two thirds of the slow test's static threshold), on top of which any model
+        default head: more than the slow test's static threshold), on top of which any model
         error during a move alarms. A first reading that is not finite or lies further from
         ``y0`` than the sensor's accuracy allows (``offset_max + span_max |y0|``, plus the noise part
         ``innovation``) is not taken: the observer starts there at ``y0`` and the detector judges
@@ -227,7 +227,7 @@ class Supervisor(Controller):
             det.noise_level, 1e-12)) ** 2), weight)
         # the offset follows a large innovation only slowly: it may be a fault building up (a drift)
         # a zone whose valve is at fault (its reading trusted) is tracked: the model stays with the chamber
-        obs.correct(Y, weight, learn=~valve, limit=0.5 * det.slow_threshold, track=valve & ~sensor)
+        obs.correct(Y, weight, learn=~valve, limit=0.5 * det.learn_limit, track=valve & ~sensor)
         yhat = obs.output()
         # trust of the estimates that replace readings
         new = sensor & (self._k_fault < 0)
