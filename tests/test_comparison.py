@@ -1,7 +1,7 @@
 """The controller comparison study (mimo_cmp.studies.comparison): coverage, notes, ranking, bound, reproducibility."""
 
+import json
 import math
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -125,29 +125,47 @@ def test_a_controller_that_raises_gets_a_note(monkeypatch):
     assert table.loc[table.controller == "pi_paper_t2", "iae_psi_s"].notna().all()  # the others still run
 
 
-#: the time-optimal bounds of the default suite's step scenarios, as the study caches them (keyed by head, p0, r,
+#: the time-optimal bounds of the default suite's step scenarios, shipped with the package (keyed by head, p0, r,
 #: settings and package version). Regenerate: mimo-cmp run comparison --recompute-bounds, then copy
-#: results/comparison/time_optimal_cache.json here (without the wall_s entries).
-BOUNDS_REFERENCE = Path(__file__).parent / "data" / "time_optimal_bounds.json"
+#: results/comparison/time_optimal_cache.json there (without the wall_s entries).
+BOUNDS_REFERENCE = Path(B.__file__).parent.parent / "data" / B.SHIPPED_BOUNDS
 
 
 def _reference_bounds(entries, tmp_path):
     cache = tmp_path / "cache.json"
-    shutil.copy(BOUNDS_REFERENCE, cache)
     bounds = B.time_optimal_bounds(entries, Plant.default().head, cache_path=cache, n_jobs=1)
-    stale = [k for k, v in bounds.items() if not v["cached"]]
-    assert not stale, f"tests/data/time_optimal_bounds.json is stale for {stale} (see BOUNDS_REFERENCE)"
+    stale = [k for k, v in bounds.items() if v["source"] != "shipped"]
+    assert not stale, f"src/mimo_cmp/data/{B.SHIPPED_BOUNDS} is stale for {stale} (see BOUNDS_REFERENCE)"
+    ref = json.loads(BOUNDS_REFERENCE.read_text())
+    used = {k for k, v in ref.items() if v["scenario"] in bounds}
+    assert set(json.loads(cache.read_text())) == used  # the study's cache records the bounds it used
     return bounds
 
 
 def test_reference_bound_matches_a_fresh_solve(tmp_path):
-    """The reference file is what time_optimal_response gives now (the cheapest step: a few s of IPOPT)."""
+    """The shipped file is what time_optimal_response gives now (the cheapest step: a few s of IPOPT)."""
     e = S.profile_step("profile_1.5_to_2121")
     ref = _reference_bounds([e], tmp_path)[e.name]
-    fresh = B.time_optimal_bounds([e], Plant.default().head, n_jobs=1)[e.name]
-    assert fresh["status"] == "optimal" and fresh["verified"] and not fresh["cached"]
+    fresh = B.time_optimal_bounds([e], Plant.default().head, n_jobs=1, use_shipped=False)[e.name]
+    assert fresh["status"] == "optimal" and fresh["verified"] and not fresh["cached"] and fresh["source"] == "solved"
     assert fresh["t_opt_s"] == pytest.approx(ref["t_opt_s"], abs=1e-9)
     assert fresh["n_star"] == ref["n_star"]
+    assert fresh["mass_bound_s"] == pytest.approx(ref["mass_bound_s"], rel=1e-9)
+
+
+def test_shipped_bounds_are_used_only_for_their_own_inputs(monkeypatch):
+    """Another head, the same step: solved, never the shipped number (the key carries the head)."""
+    calls = []
+    monkeypatch.setattr(B, "_bound_task", lambda head, p0, r: calls.append(head) or {
+        "t_opt_s": 0.5, "status": "optimal", "verified": True, "n_star": 50, "mass_bound_s": 0.1, "wall_s": 0.0})
+    e = S.profile_step("profile_1.5_to_2121")
+    head = Plant.default().head
+    assert B.time_optimal_bounds([e], head, n_jobs=1)[e.name]["source"] == "shipped" and not calls
+    other = head.replace(volume=1.01 * np.asarray(head.volume))
+    got = B.time_optimal_bounds([e], other, n_jobs=1)[e.name]
+    assert got["source"] == "solved" and got["t_opt_s"] == 0.5 and len(calls) == 1
+    got = B.time_optimal_bounds([e], head, n_jobs=1, recompute=True)[e.name]
+    assert got["source"] == "solved" and len(calls) == 2
 
 
 def test_time_optimal_bound_is_below_every_controller_on_every_step_scenario(tmp_path):
@@ -183,16 +201,17 @@ def test_bound_cache_is_keyed_by_the_inputs(tmp_path, monkeypatch):
     entries = [S.profile_step("profile_1.5_to_2121"), S.uniform_step(1.0)]
     path = tmp_path / "cache.json"
     head = Plant.default().head
-    first = B.time_optimal_bounds(entries, head, cache_path=path, n_jobs=1)
+    first = B.time_optimal_bounds(entries, head, cache_path=path, n_jobs=1, use_shipped=False)
     assert len(calls) == 2 and not any(v["cached"] for v in first.values())
-    again = B.time_optimal_bounds(entries + [S.uniform_step(2.0)], head, cache_path=path, n_jobs=1)
+    again = B.time_optimal_bounds(entries + [S.uniform_step(2.0)], head, cache_path=path, n_jobs=1,
+                                  use_shipped=False)
     assert len(calls) == 3  # only the new scenario was computed
     for e in entries:
         assert again[e.name]["cached"] and again[e.name]["t_opt_s"] == first[e.name]["t_opt_s"]
     other = B.time_optimal_bounds(entries, head.replace(volume=np.asarray(head.volume) * 1.1), cache_path=path,
-                                  n_jobs=1)
+                                  n_jobs=1, use_shipped=False)
     assert len(calls) == 5 and not any(v["cached"] for v in other.values())  # another head: recomputed
-    B.time_optimal_bounds(entries, head, cache_path=path, n_jobs=1, recompute=True)
+    B.time_optimal_bounds(entries, head, cache_path=path, n_jobs=1, recompute=True, use_shipped=False)
     assert len(calls) == 7
 
 

@@ -17,8 +17,9 @@ For every step scenario (a single set-point step from equilibrium at t = 0) the
 time-optimal response the valves allow,
 :func:`mimo_cmp.analysis.time_optimal.time_optimal_response` on the truth's head,
 is computed once (cached in ``time_optimal_cache.json`` next to the results, keyed
-by its inputs) and each controller's response time (true pressures, max over zones)
-is reported as a ratio to it.
+by its inputs; the default suite's bounds on the default head ship with the package,
+:data:`mimo_cmp.evaluation.bounds.SHIPPED_BOUNDS`) and each controller's response time
+(true pressures, max over zones) is reported as a ratio to it.
 
 Ranking
 -------
@@ -121,7 +122,8 @@ def add_arguments(parser):
                         help="skip the supervised rows (every controller also runs wrapped in the safety supervisor)")
     parser.add_argument("--no-robustness", action="store_true", help="skip the Monte Carlo")
     parser.add_argument("--no-bounds", action="store_true", help="skip the time-optimal bounds")
-    parser.add_argument("--recompute-bounds", action="store_true", help="ignore time_optimal_cache.json")
+    parser.add_argument("--recompute-bounds", action="store_true",
+                        help="solve every bound again (ignore time_optimal_cache.json and the shipped bounds)")
     parser.add_argument("--n-jobs", type=n_jobs, default=-1, help="joblib workers (bounds, Monte Carlo); default all")
     parser.add_argument("--no-realtime", action="store_true",
                         help="skip the compute-time verdict (step times on one run) and the latency table")
@@ -231,8 +233,9 @@ def _write_tables(ctx, table, timing, bounds):
                     "missing values)", echo=False)
     bt = None
     if bounds:
-        bt = pd.DataFrame([{"scenario": k, **{kk: v[kk] for kk in ("t_opt_s", "status", "verified", "n_star",
-                                                                     "mass_bound_s")}} for k, v in bounds.items()])
+        bt = pd.DataFrame([{"scenario": k, **{kk: v.get(kk) for kk in ("t_opt_s", "status", "verified", "n_star",
+                                                                         "mass_bound_s", "source")}}
+                           for k, v in bounds.items()])
         ctx.write_table("time_optimal_bounds", bt, title="Time-optimal response the valves allow (truth's head)",
                         echo=False)
     win = winners(table)
