@@ -499,6 +499,8 @@ cli_case("comparison-duplicate-controller", ["comparison", "--controllers", "lqi
          "more than once", "lqi")
 cli_case("comparison-contradiction", ["comparison", "--no-robustness", "--robust-controllers", "lqi"],
          "--robust-controllers", "--no-robustness")
+cli_case("comparison-supervised-contradiction", ["comparison", "--no-supervised", "--supervised-all"],
+         "--supervised-all", "--no-supervised")
 cli_case("comparison-missing-params", ["comparison", "--params", "no_such_head.toml"], "--params",
          "no_such_head.toml")
 cli_case("comparison-empty-params", ["comparison", "--params", "{tmp}/empty.toml"], "--params", "empty.toml",

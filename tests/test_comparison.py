@@ -293,3 +293,43 @@ def test_study_rejects_counts_below_one(flag, tmp_path, capsys):
         code = exc.code
     assert code != 0 and "positive integer" in capsys.readouterr().err
     assert not (tmp_path / "comparison").exists()
+
+
+def test_supervised_all_lifts_the_budget_of_the_supervised_rows_only():
+    """--supervised-all: every +sup row on every scenario, the bare rows keep their budget."""
+    from mimo_cmp.studies.comparison import DEFAULT_BUDGET_GROUPS, default_budget
+
+    entries = S.suite()
+    names = T.with_supervised(["nmpc", "mpc_daqp", "pi_paper_t2"])
+    budget = default_budget(names, entries)
+    assert set(budget) == {"nmpc", "nmpc+sup", "mpc_daqp+sup"}  # the PIs run everything anyway
+    assert budget["nmpc+sup"] == [] and all(S_ in [e.name for e in entries if e.group == "fault"]
+                                            for S_ in budget["mpc_daqp+sup"])
+    lifted = default_budget(names, entries, supervised_all=True)
+    assert lifted == {"nmpc": budget["nmpc"]}
+    assert [e.name for e in entries if e.group in DEFAULT_BUDGET_GROUPS["nmpc"]] == lifted["nmpc"]
+
+
+def test_a_failed_background_monte_carlo_is_run_again_in_the_foreground(tmp_path, monkeypatch):
+    """The Monte Carlo runs beside the controllers; if its worker pool dies there, it runs again alone (its numbers
+    are seeded per plant): the tables are there, the manifest says what happened."""
+    from mimo_cmp.studies import comparison as C
+
+    real, calls = C._robustness_run, []
+
+    def flaky(*a):
+        calls.append(a)
+        return ("robustness failed: TerminatedWorkerError: simulated", 0.0) if len(calls) == 1 else real(*a)
+
+    monkeypatch.setattr(C, "_robustness_run", flaky)
+    argv = ["run", "comparison", "--quick", "--quiet", "--no-bounds", "--no-realtime", "--no-supervised",
+            "--controllers", "pi_paper_t2", "--robust-controllers", "pi_paper_t2", "--n-plants", "3",
+            "--out", str(tmp_path)]
+    assert main(argv) == 0
+    out = tmp_path / "comparison"
+    assert len(calls) == 2
+    runs = pd.read_csv(out / "robustness_runs.csv")
+    assert len(runs) == 3 and (runs["controller"] == "pi_paper_t2").all()
+    params = json.loads((out / "manifest.json").read_text())["parameters"]
+    assert "simulated" in params["robustness_background_failure"]
+    assert params["robustness"]["n_plants"] == 3

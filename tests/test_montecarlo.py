@@ -228,3 +228,23 @@ def test_study_rejects_a_bad_plant_count(tmp_path, capsys):
     except SystemExit as exc:
         code = exc.code
     assert code != 0 and "positive integer" in capsys.readouterr().err
+
+
+def test_valves_past_the_sensor_range_warn_once_with_the_count():
+    """Perturbed valve gains that reach past the sensor's range: one warning naming the count, not one per chunk;
+    the count is what reach_kpa says of the sampled heads."""
+    import warnings
+
+    from mimo_cmp.sim.checks import SensorRangeWarning, reach_kpa
+
+    nominal = Plant.default()
+    heads = [p.head for p in sample_plants(16, seed=4, nominal=nominal)]
+    expected = sum(float(np.max(reach_kpa(h, nominal.actuator))) > nominal.sensor.p_max for h in heads)
+    # the default head holds 99.94-99.98 kPa at full command against a 100 kPa range: most perturbed heads pass it
+    assert 0 < expected < 16
+    with warnings.catch_warnings(record=True) as got:
+        warnings.simplefilter("always")
+        df = rb.run(["pi_paper_t2"], n_plants=16, seed=4, batch_size=4, backend="serial")
+    ranged = [w for w in got if issubclass(w.category, SensorRangeWarning)]
+    assert len(ranged) == 1 and f"{expected} of 16 perturbed heads" in str(ranged[0].message)
+    assert df.attrs["sensor_range"]["n_heads_reaching_past_range"] == expected

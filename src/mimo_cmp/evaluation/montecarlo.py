@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import pickle
 import time
+import warnings
 
 import numpy as np
 
@@ -49,6 +50,7 @@ from mimo_cmp.evaluation.perturb import DEFAULT_RANGES, plant_noise_seeds, sampl
 from mimo_cmp.evaluation.runs import SPEC_RESPONSE_TIME_S, SPEC_SSE_PSI, spec_rows
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.scenarios import REPEAT_SEED_STRIDE
+from mimo_cmp.sim.checks import SensorRangeWarning, reach_kpa
 from mimo_cmp.sim.scenario import Scenario
 from mimo_cmp.sim.simulator import simulate
 
@@ -121,7 +123,9 @@ def _sim_task(task):
 
     name, blob, design_plant, scenario, heads, seeds, first_index, signal, nominal = task
     ctrl = pickle.loads(blob) if blob is not None else make(name, design_plant, scenario.dt)
-    res = simulate([nominal.replace(head=h) for h in heads], ctrl, scenario, seeds=list(seeds))
+    with warnings.catch_warnings():  # run() counts the perturbed valves that reach past the sensor's range, once
+        warnings.simplefilter("ignore", SensorRangeWarning)
+        res = simulate([nominal.replace(head=h) for h in heads], ctrl, scenario, seeds=list(seeds))
     rows = spec_rows(res, scenario, seeds, first_index=first_index, signal=signal)
     for r in rows:
         r["controller"] = name
@@ -216,7 +220,8 @@ def run(controllers, scenario=None, n_plants=200, *, seed=0, backend="joblib", n
         One row per (controller, plant), columns :data:`COLUMNS` (see
         :func:`mimo_cmp.evaluation.runs.spec_rows`). ``df.attrs`` holds ``n_plants`` (requested),
         ``plant_counts``, ``seed``, ``scenario``, ``designs`` (per controller: class, design time, how it
-        was shipped, capabilities) and ``wall_time_s``.
+        was shipped, capabilities), ``sensor_range`` (how many perturbed heads' valves reach past the
+        sensor's range: warned once, :class:`~mimo_cmp.sim.checks.SensorRangeWarning`) and ``wall_time_s``.
     """
     import pandas as pd
 
@@ -236,6 +241,7 @@ def run(controllers, scenario=None, n_plants=200, *, seed=0, backend="joblib", n
     counts = _plant_counts(names, n_plants, max_plants, {n: info[n]["capabilities"]["cost"] for n in names})
 
     heads = [p.head for p in sample_plants(n_plants, seed=seed, ranges=ranges, nominal=nominal)]
+    sensor_range = _sensor_range(heads, nominal)
     seeds = plant_noise_seeds(n_plants, seed)
     noise_repeats = validation.positive_int("noise_repeats", noise_repeats)
     rep_seeds = [[s + REPEAT_SEED_STRIDE * k for s in seeds] for k in range(noise_repeats)]
@@ -246,8 +252,29 @@ def run(controllers, scenario=None, n_plants=200, *, seed=0, backend="joblib", n
     df = pd.DataFrame(rows, columns=COLUMNS)
     df.attrs.update(n_plants=n_plants, plant_counts=counts, seed=seed, scenario=scenario.to_dict(),
                     designs=info, backend=backend, batch_size=batch_size, signal=signal, noise_repeats=noise_repeats,
-                    wall_time_s=time.perf_counter() - t_start)
+                    sensor_range=sensor_range, wall_time_s=time.perf_counter() - t_start)
     return df
+
+
+def _sensor_range(heads, nominal):
+    """Perturbed heads whose valves reach past the sensor's range: one warning for the whole run, and its record.
+
+    The simulator warns per batch (:class:`~mimo_cmp.sim.checks.SensorRangeWarning`) when a valve at full
+    command can hold more than the sensor reads; for a Monte Carlo's perturbed valve gains that is a count,
+    not one message per chunk and worker. A reading at the rail is still flagged per sample
+    (``sensor_saturated``) in every run.
+    """
+    p_max = float(nominal.sensor.p_max)
+    reach = np.array([float(np.max(reach_kpa(h, nominal.actuator))) for h in heads])
+    n_over = int(np.sum(reach > p_max + 1e-9))
+    rec = {"p_max_kpa": p_max, "n_heads_reaching_past_range": n_over, "n_heads": len(heads),
+           "highest_reach_kpa": float(np.max(reach)) if len(reach) else float("nan")}
+    if n_over:
+        warnings.warn(f"{n_over} of {len(heads)} perturbed heads have valves that can hold more than the sensor's "
+                      f"range p_max = {p_max:g} kPa (up to {rec['highest_reach_kpa']:.4g} kPa at full command); "
+                      f"readings at the rail are flagged 'sensor_saturated' in their runs",
+                      SensorRangeWarning, stacklevel=3)
+    return rec
 
 
 def designs(df) -> dict:

@@ -92,10 +92,16 @@ DEFAULT_BUDGET_GROUPS: dict = {
 }
 
 
-def default_budget(names, entries):
-    """The default mode's budget of ``names`` on ``entries``: name -> scenario names (:data:`DEFAULT_BUDGET_GROUPS`)."""
+def default_budget(names, entries, *, supervised_all=False):
+    """The default mode's budget of ``names`` on ``entries``: name -> scenario names (:data:`DEFAULT_BUDGET_GROUPS`).
+
+    ``supervised_all``: no budget for the supervised (``+sup``) rows, which then run on every scenario
+    (the check that every supervised controller is silent on every nominal scenario and safe on every
+    fault, in one command; the bare rows keep their budget).
+    """
     return {n: [e.name for e in entries if e.group in groups]
-            for n, groups in DEFAULT_BUDGET_GROUPS.items() if n in names}
+            for n, groups in DEFAULT_BUDGET_GROUPS.items()
+            if n in names and not (supervised_all and n.endswith("+sup"))}
 
 
 #: controllers of the Monte Carlo in the default mode (the cheap, vectorised ones plus one MPC)
@@ -120,6 +126,9 @@ def add_arguments(parser):
                         help=f"controllers of the Monte Carlo (default {' '.join(ROBUST_DEFAULT)})")
     parser.add_argument("--no-supervised", action="store_true",
                         help="skip the supervised rows (every controller also runs wrapped in the safety supervisor)")
+    parser.add_argument("--supervised-all", action="store_true",
+                        help="run every supervised row on every scenario (the default budget leaves the looped "
+                             "controllers' +sup rows to the faults); the bare rows keep their budget")
     parser.add_argument("--no-robustness", action="store_true", help="skip the Monte Carlo")
     parser.add_argument("--no-bounds", action="store_true", help="skip the time-optimal bounds")
     parser.add_argument("--recompute-bounds", action="store_true",
@@ -143,25 +152,39 @@ def check_arguments(args):
     registered_controllers("--robust-controllers", getattr(args, "robust_controllers", None))
     if getattr(args, "no_robustness", False) and getattr(args, "robust_controllers", None):
         raise InputValueError("--robust-controllers and --no-robustness contradict each other: give one of them")
+    if getattr(args, "no_supervised", False) and getattr(args, "supervised_all", False):
+        raise InputValueError("--supervised-all and --no-supervised contradict each other: give one of them")
 
 
-def _robustness(ctx, names, n_plants, n_jobs, design_plant, nominal):
-    """The Monte Carlo (:func:`mimo_cmp.evaluation.montecarlo.run`) and its tables and figure."""
+def _robustness_run(names, n_plants, seed, n_jobs, design_plant, nominal):
+    """The Monte Carlo itself (:func:`mimo_cmp.evaluation.montecarlo.run`): ``(table, wall s)`` or ``(message, wall s)``.
+
+    Pure (no output): it runs in a background thread while the controllers run, and
+    :func:`_robustness_report` writes what it found once the comparison's own tables are out.
+    """
     t = time.perf_counter()
     try:
-        df = montecarlo.run(list(names), None, n_plants, seed=ctx.seed, backend="joblib", n_jobs=n_jobs,
+        df = montecarlo.run(list(names), None, n_plants, seed=seed, backend="joblib", n_jobs=n_jobs,
                             design_plant=design_plant, nominal=nominal)
-        summ = montecarlo.summary(df)
+        montecarlo.summary(df)  # a table the summary rejects is a failed Monte Carlo
     except Exception as exc:  # the comparison stands without the Monte Carlo; the manifest says why
-        msg = f"robustness failed: {type(exc).__name__}: {exc}"
-        ctx.log(msg)
-        ctx.record(robustness={"failed": msg})
+        return f"robustness failed: {type(exc).__name__}: {exc}", time.perf_counter() - t
+    return df, time.perf_counter() - t
+
+
+def _robustness_report(ctx, names, n_plants, outcome):
+    """The Monte Carlo's tables, figure and manifest record from :func:`_robustness_run`'s outcome."""
+    df, wall = outcome
+    if isinstance(df, str):
+        ctx.log(df)
+        ctx.record(robustness={"failed": df})
         return None
+    summ = montecarlo.summary(df)
     attrs = {k: v for k, v in df.attrs.items() if k != "wall_time_s"}
     ctx.record(robustness={"controllers": list(names), "n_plants": n_plants, "seed": ctx.seed, "backend": "joblib",
                            "design_plant": "design_head(truth)",
                            "nominal": "the truth (--params or Plant.default())", "attrs": attrs,
-                           "wall_s_not_reproducible": round(time.perf_counter() - t, 1)})
+                           "wall_s_not_reproducible": round(wall, 1)})
     csv = ctx.out_dir / "robustness_runs.csv"
     df.to_csv(csv, index=False, float_format="%.10g")
     ctx.files.append(csv.name)
@@ -189,7 +212,8 @@ def _settings(ctx, args):
     entries = suite_mod.suite(seed=ctx.seed, full=full, quick=quick)
     return dict(full=full, quick=quick, params=params, truth=truth, dh=design_head(truth), names=names,
                 n_seeds=getattr(args, "n_seeds", None) or (3 if full else 1), entries=entries,
-                budget={} if full else default_budget(names, entries),
+                budget={} if full else default_budget(names, entries,
+                                                      supervised_all=getattr(args, "supervised_all", False)),
                 n_jobs=getattr(args, "n_jobs", -1))
 
 
@@ -252,19 +276,30 @@ def _write_tables(ctx, table, timing, bounds):
     return summary, win, bt
 
 
-def _monte_carlo(ctx, args, st):
+def _start_monte_carlo(ctx, args, st):
+    """The Monte Carlo in a background thread (its workers are processes), while the controllers run.
+
+    Returns ``(pool, future, names, n_plants)``, or Nones when there is none to run. Its numbers do not
+    depend on what runs beside it (seeded per plant); it is waited for before the compute-time verdict,
+    which times the controllers on a machine without it.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
     from mimo_cmp.registry import REGISTRY
 
     if getattr(args, "no_robustness", False):
-        return None
+        return None, None, None, None
     n_plants = getattr(args, "n_plants", None) or (1000 if st["full"] else 8 if st["quick"] else 200)
     given = registered_controllers("--robust-controllers", getattr(args, "robust_controllers", None))
     robust = given or [n for n in ROBUST_DEFAULT if n in REGISTRY]
     if st["quick"] and not getattr(args, "robust_controllers", None):
         robust = [n for n in robust if n in st["names"]][:2]
     if not robust:
-        return None
-    return _robustness(ctx, robust, n_plants, st["n_jobs"], st["dh"], nominal=st["truth"])
+        return None, None, None, None
+    ctx.log(f"  Monte Carlo over {n_plants} perturbed plants of {', '.join(robust)} (in the background) ...")
+    pool = ThreadPoolExecutor(max_workers=1)
+    future = pool.submit(_robustness_run, robust, n_plants, ctx.seed, st["n_jobs"], st["dh"], st["truth"])
+    return pool, future, robust, n_plants
 
 
 def _realtime(ctx, args, st, controllers, table, summary):
@@ -298,6 +333,7 @@ def _realtime(ctx, args, st, controllers, table, summary):
 def run(ctx, args):
     st = _settings(ctx, args)
     pool, future = _start_bounds(ctx, args, st)
+    mc_pool, mc_future, mc_names, mc_plants = _start_monte_carlo(ctx, args, st)
     table, timing, traces, controllers = compare(st["names"], st["entries"], truth=st["truth"], design=st["dh"],
                                                  n_seeds=st["n_seeds"], budget=st["budget"], log=ctx.log,
                                                  progress=ctx.progress)
@@ -316,7 +352,16 @@ def run(ctx, args):
         ctx.save_figure(plot_responses([e for e in st["entries"] if e.group == "fault"], traces,
                                        [n for n in st["names"] if n.endswith("+sup")]), "responses_supervised")
     ctx.save_figure(plot_heatmap(table), "heatmap")
+    mc_outcome = None
+    if mc_future is not None:
+        ctx.log("  waiting for the Monte Carlo ...")
+        mc_outcome = mc_future.result()
+        mc_pool.shutdown()
+        if isinstance(mc_outcome[0], str):  # its numbers do not depend on where it runs: run it again, alone
+            ctx.log(f"  {mc_outcome[0]} (in the background); running it again in the foreground ...")
+            ctx.record(robustness_background_failure=mc_outcome[0])
+            mc_outcome = _robustness_run(mc_names, mc_plants, ctx.seed, st["n_jobs"], st["dh"], st["truth"])
     rt, best, lat = _realtime(ctx, args, st, controllers, table, summary)
-    robust_summary = _monte_carlo(ctx, args, st)
+    robust_summary = None if mc_outcome is None else _robustness_report(ctx, mc_names, mc_plants, mc_outcome)
     ctx.write_text("results.md", comparison_markdown(ctx, table, summary, win, bt, robust_summary,
                                                      realtime=rt, best=best, latency=lat))
