@@ -163,6 +163,11 @@ class FaultDetector:
         """(B, 4) bool: valve faults of a common cause (the supply), latched with them."""
         return self._common & self.latched["det_valve"]
 
+    @property
+    def residual_only(self):
+        """(B, 4) bool: zones whose only latched sensor detection is the residual (a slow discrepancy)."""
+        return self._residual_only_mask()
+
     def _residual_only_mask(self):
         """(B, 4) bool: zones whose only latched sensor detection is the residual."""
         out = self.latched["det_residual"].copy()

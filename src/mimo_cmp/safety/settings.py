@@ -88,6 +88,13 @@ class SupervisorSettings:
         attributed to the plant and absorbed (:mod:`mimo_cmp.safety.detection`).
     absorb_s : float, s
         How long it must have stopped growing.
+    keep_small_slow : bool
+        A reading at fault by the residual alone (no jump, freeze, dropout or noise) stays in the
+        loop while its discrepancy is below ``absorb_psi``: it is flagged and the interlock is
+        armed, but it is replaced by the estimate only once the discrepancy passes what the plant
+        may explain (and from then on until the fault clears). A leak, which a single sensor cannot
+        tell from a drift until the discrepancy stops growing, then keeps its loop; a drift is
+        replaced once it passes ``absorb_psi``. ``False``: replace from the first detection.
     hold_off_s : float, s
         The interlock stays armed this long after the last detection has cleared (1 s: a loop
         that acted through a fault carries its wind-up into the recovery; after the 0.5 s supply
@@ -121,6 +128,7 @@ class SupervisorSettings:
     estimate_drift_kpa_s: float = 0.1
     absorb_psi: float = 0.15
     absorb_s: float = 0.5
+    keep_small_slow: bool = True
     hold_off_s: float = 1.0
     margin_dp_psi: float = 0.02
     margin_p_psi: float = 0.05
@@ -138,6 +146,7 @@ class SupervisorSettings:
         object.__setattr__(self, "p_false_frozen", validation.real("p_false_frozen", self.p_false_frozen, lo=0.0,
                                                                    hi=1.0, lo_open=True, hi_open=True))
         object.__setattr__(self, "injection", validation.real("injection", self.injection, lo=0.0, hi=1.0))
+        object.__setattr__(self, "keep_small_slow", validation.boolean("keep_small_slow", self.keep_small_slow))
         object.__setattr__(self, "valve_response", validation.real("valve_response", self.valve_response, lo=0.0,
                                                                    hi=1.0, lo_open=True, hi_open=True))
         if self.noise_factor <= 1.0:

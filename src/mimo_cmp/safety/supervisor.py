@@ -12,7 +12,10 @@ Each sample, for every run of a batch at once:
 
    * a reading at fault whose estimate is trusted is **replaced** by the observer's estimate
      (``act_replace``): the wrapped controller never sees it, and the observer stops learning
-     from it (a noisy reading is still used, weighted by ``(sigma / sigma_now)^2``);
+     from it (a noisy reading is still used, weighted by ``(sigma / sigma_now)^2``). A reading
+     at fault by the slow residual alone stays in the loop while its discrepancy is within
+     ``absorb_psi`` (``keep_small_slow``): a leak and a drift that has just begun look the same
+     to one sensor, and replacing a good reading costs the loop the leak;
    * the loop of a zone is **held** (``act_hold``) when its estimate is no longer trustworthy
      (its uncertainty bound ``gain_error |yhat - yhat_fault| + estimate_drift (t - t_fault)`` has
      passed ``trust_kpa``, or its valve is at fault too), or when its valve alone does not
@@ -199,6 +202,7 @@ class Supervisor(Controller):
         self._det = FaultDetector(self.thresholds, self.settings, (B, 4))
         self._k = 0
         self._k_fault = np.full((B, 4), -1)
+        self._hard = np.zeros((B, 4), dtype=bool)  # zones at fault whose reading has been taken out of the loop
         self._y_fault = np.zeros((B, 4))
         self._last_alarm = np.full(B, -10 ** 9)
 
@@ -236,8 +240,14 @@ class Supervisor(Controller):
         uncert = (st.gain_error * np.abs(yhat - self._y_fault)
                   + st.estimate_drift_kpa_s * (self._k - self._k_fault) * self.dt)
         trusted = sensor & (uncert <= st.trust_kpa) & ~valve
-        held = (sensor & ~trusted) | (valve & ~det.common)
-        replaced = sensor & trusted & ~held
+        # a small slow discrepancy (the residual alone, within what the plant may explain: a leak or a drift
+        # just begun) keeps its reading in the loop; once it has passed that, the reading is out until it clears
+        small = det.residual_only & ~valve & (np.abs(np.where(np.isfinite(Y), Y - yp, np.inf))
+                                              <= self.thresholds.absorb)
+        self._hard = sensor & (self._hard | ~small)
+        soft = (sensor & ~self._hard) if st.keep_small_slow else np.zeros_like(sensor)
+        held = ((sensor & ~trusted) | (valve & ~det.common)) & ~soft
+        replaced = sensor & trusted & ~held & ~soft
         y_fed = np.where(replaced, yhat, Y)
         y_fed = np.where(held, R, y_fed)
         u = np.asarray(self.controller.step(y_fed[0] if single else y_fed, r), dtype=float)
