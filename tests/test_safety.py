@@ -278,23 +278,22 @@ def test_supervisor_lets_the_loops_ride_out_a_supply_drop():
 
 
 @pytest.mark.parametrize("name", ["pi_paper_t2", "lqi"])
-def test_a_leak_keeps_its_loop_while_its_discrepancy_is_small(name):
+def test_keep_small_slow_lets_a_leak_keep_its_loop(name):
     """A leak opens in chamber 1: one sensor cannot tell it from a drift until the discrepancy stops growing, so the
-    slow residual flags it; the reading stays in the loop while the discrepancy is within absorb_psi
-    (keep_small_slow), so the supervised loop answers the leak like the bare one. Replacing the reading from the
-    first detection (keep_small_slow=False) left the loop blind to the leak until absorb_s attributed it to the
-    plant: event IAE 15x (the paper's PI) and 30x (LQI) the bare loop's in the main job."""
+    slow residual flags it. By default the reading is replaced from that first detection, and the loop is blind to
+    the leak until absorb_s attributes it to the plant (event IAE 15x the bare loop's for the paper's PI, 30x for
+    LQI in the main job). With keep_small_slow the reading stays in the loop while the discrepancy is within
+    absorb_psi: the supervised loop answers the leak like the bare one, and the leak is still flagged."""
     entry = next(e for e in S.suite(seed=0) if e.name == "dist_leak_c1")
     t0 = entry.scenario.events[0].t_start
-    bare = simulate(TRUTH, make(name, HEAD), entry.scenario)
-    sup = simulate(TRUTH, make(name + "+sup", HEAD), entry.scenario)
-    strict = simulate(TRUTH, Supervisor(controller=make(name, HEAD), head=HEAD,
-                                        settings=SupervisorSettings(keep_small_slow=False)), entry.scenario)
-    iae = {k: float(np.sum(metrics.iae(r, t0=t0))) for k, r in (("bare", bare), ("sup", sup), ("strict", strict))}
-    assert metrics.alarm_samples(sup, t0=t0) > 0  # still detected (and the interlock armed)
-    assert iae["sup"] <= 1.5 * iae["bare"], iae
-    assert iae["strict"] > 3.0 * iae["bare"], iae  # what the rule buys
-    assert not sup.flags["act_replace"].any()
+    runs = {"bare": make(name, HEAD), "default": make(name + "+sup", HEAD),
+            "soft": Supervisor(controller=make(name, HEAD), head=HEAD, settings=SupervisorSettings(keep_small_slow=True))}
+    res = {k: simulate(TRUTH, c, entry.scenario) for k, c in runs.items()}
+    iae = {k: float(np.sum(metrics.iae(r, t0=t0))) for k, r in res.items()}
+    assert metrics.alarm_samples(res["soft"], t0=t0) > 0  # still detected (and the interlock armed)
+    assert iae["soft"] <= 1.5 * iae["bare"], iae
+    assert iae["default"] > 3.0 * iae["bare"], iae  # what the option buys
+    assert not res["soft"].flags["act_replace"].any() and res["default"].flags["act_replace"].any()
 
 
 def test_supervised_mpc_keeps_the_walls_through_a_supply_loss():

@@ -89,12 +89,16 @@ class SupervisorSettings:
     absorb_s : float, s
         How long it must have stopped growing.
     keep_small_slow : bool
-        A reading at fault by the residual alone (no jump, freeze, dropout or noise) stays in the
-        loop while its discrepancy is below ``absorb_psi``: it is flagged and the interlock is
-        armed, but it is replaced by the estimate only once the discrepancy passes what the plant
-        may explain (and from then on until the fault clears). A leak, which a single sensor cannot
-        tell from a drift until the discrepancy stops growing, then keeps its loop; a drift is
-        replaced once it passes ``absorb_psi``. ``False``: replace from the first detection.
+        Opt-in (default ``False``: a reading at fault is replaced from its first detection). With
+        ``True`` a reading at fault by the residual alone (no jump, freeze, dropout or noise)
+        stays in the loop while its discrepancy is below ``absorb_psi``: it is flagged and the
+        interlock is armed, and it is replaced by the estimate only once the discrepancy passes
+        what the plant may explain (and from then on until the fault clears). A leak, which a
+        single sensor cannot tell from a drift until the discrepancy stops growing, then keeps its
+        loop (event IAE on ``dist_leak_c1`` as the bare loop's instead of 5.7-30x); but a drift is
+        followed until it is ``absorb_psi`` off, and the switch to the estimate then jumps by that
+        much: the real-time NMPC's estimator does not recover from it (chamber 3 ends 0.48 psi low,
+        held at the interlock's bound, on ``fault_sensor_drift_c3``; docs/safety.md).
     hold_off_s : float, s
         The interlock stays armed this long after the last detection has cleared (1 s: a loop
         that acted through a fault carries its wind-up into the recovery; after the 0.5 s supply
@@ -128,7 +132,7 @@ class SupervisorSettings:
     estimate_drift_kpa_s: float = 0.1
     absorb_psi: float = 0.15
     absorb_s: float = 0.5
-    keep_small_slow: bool = True
+    keep_small_slow: bool = False
     hold_off_s: float = 1.0
     margin_dp_psi: float = 0.02
     margin_p_psi: float = 0.05

@@ -12,10 +12,10 @@ Each sample, for every run of a batch at once:
 
    * a reading at fault whose estimate is trusted is **replaced** by the observer's estimate
      (``act_replace``): the wrapped controller never sees it, and the observer stops learning
-     from it (a noisy reading is still used, weighted by ``(sigma / sigma_now)^2``). A reading
-     at fault by the slow residual alone stays in the loop while its discrepancy is within
-     ``absorb_psi`` (``keep_small_slow``): a leak and a drift that has just begun look the same
-     to one sensor, and replacing a good reading costs the loop the leak;
+     from it (a noisy reading is still used, weighted by ``(sigma / sigma_now)^2``). Opt-in
+     (``keep_small_slow``): a reading at fault by the slow residual alone stays in the loop while
+     its discrepancy is within ``absorb_psi`` (a leak and a drift that has just begun look the
+     same to one sensor, and replacing a good reading costs the loop the leak);
    * the loop of a zone is **held** (``act_hold``) when its estimate is no longer trustworthy
      (its uncertainty bound ``gain_error |yhat - yhat_fault| + estimate_drift (t - t_fault)`` has
      passed ``trust_kpa``, or its valve is at fault too), or when its valve alone does not
