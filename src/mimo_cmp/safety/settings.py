@@ -259,8 +259,9 @@ class Thresholds:
         static valve error: the observer starts at the readings and its offset learns the static
         model error (``offset_tau_s``); what a move does to the model's error is the test's
         ``model_error`` part. (With the static part the drift of ``fault_sensor_drift_c3`` was
-        found 0.22-0.24 s after it started; without it 0.12-0.18 s, while the largest test ratio
-        over the 200-plant Monte Carlo x 3 noise seeds went from 0.68 to 0.74: docs/safety.md.)
+        found 0.22-0.24 s after it started by the slowest finders; without it 0.05-0.17 s over every
+        supervised controller, while the largest slow-test ratio over the 200-plant Monte Carlo x 3
+        noise seeds went from 0.68 to 0.75 of its threshold: docs/safety.md.)
     absorb : float, kPa
         Largest discrepancy attributed to the plant (``absorb_psi``).
     zero_error : float, kPa
