@@ -319,7 +319,7 @@ def test_a_failed_background_monte_carlo_is_run_again_in_the_foreground(tmp_path
 
     def flaky(*a):
         calls.append(a)
-        return ("robustness failed: TerminatedWorkerError: simulated", 0.0) if len(calls) == 1 else real(*a)
+        return ("robustness failed: TerminatedWorkerError: simulated", None, 0.0) if len(calls) == 1 else real(*a)
 
     monkeypatch.setattr(C, "_robustness_run", flaky)
     argv = ["run", "comparison", "--quick", "--quiet", "--no-bounds", "--no-realtime", "--no-supervised",

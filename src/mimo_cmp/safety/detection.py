@@ -166,10 +166,6 @@ class FaultDetector:
     @property
     def residual_only(self):
         """(B, 4) bool: zones whose only latched sensor detection is the residual (a slow discrepancy)."""
-        return self._residual_only_mask()
-
-    def _residual_only_mask(self):
-        """(B, 4) bool: zones whose only latched sensor detection is the residual."""
         out = self.latched["det_residual"].copy()
         for name in SENSOR_DETECTIONS:
             if name != "det_residual":
@@ -305,7 +301,7 @@ class FaultDetector:
         clear = at_fault & (self._quiet >= th.clear_n)
         # a slow discrepancy that has stopped growing while still small is the plant's (a leak, a change the
         # model does not know), not the sensor's: a drift does not stop, a bias arrives as a jump (det_rate)
-        only_residual = self.latched["det_residual"] & ~(sensor & ~self._residual_only_mask()) & ~valve
+        only_residual = self.latched["det_residual"] & ~(sensor & ~self.residual_only) & ~valve
         moved = ~valid | (np.abs(nu - self._nu_ref) > th.innovation)
         self._nu_ref = np.where(moved | ~only_residual, nu, self._nu_ref)
         self._still = np.where(only_residual & ~moved, self._still + 1, 0)

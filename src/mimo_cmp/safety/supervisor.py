@@ -242,12 +242,15 @@ class Supervisor(Controller):
         trusted = sensor & (uncert <= st.trust_kpa) & ~valve
         # a small slow discrepancy (the residual alone, within what the plant may explain: a leak or a drift
         # just begun) keeps its reading in the loop; once it has passed that, the reading is out until it clears
-        small = det.residual_only & ~valve & (np.abs(np.where(np.isfinite(Y), Y - yp, np.inf))
-                                              <= self.thresholds.absorb)
-        self._hard = sensor & (self._hard | ~small)
-        soft = (sensor & ~self._hard) if st.keep_small_slow else np.zeros_like(sensor)
-        held = ((sensor & ~trusted) | (valve & ~det.common)) & ~soft
-        replaced = sensor & trusted & ~held & ~soft
+        held = (sensor & ~trusted) | (valve & ~det.common)
+        out = sensor  # the zones whose reading is taken out of the loop
+        if st.keep_small_slow:
+            small = det.residual_only & ~valve & (np.abs(np.where(np.isfinite(Y), Y - yp, np.inf))
+                                                  <= self.thresholds.absorb)
+            self._hard = sensor & (self._hard | ~small)
+            out = self._hard
+            held &= out | ~sensor
+        replaced = out & trusted & ~held
         y_fed = np.where(replaced, yhat, Y)
         y_fed = np.where(held, R, y_fed)
         u = np.asarray(self.controller.step(y_fed[0] if single else y_fed, r), dtype=float)

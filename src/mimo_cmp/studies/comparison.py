@@ -157,7 +157,8 @@ def check_arguments(args):
 
 
 def _robustness_run(names, n_plants, seed, n_jobs, design_plant, nominal):
-    """The Monte Carlo itself (:func:`mimo_cmp.evaluation.montecarlo.run`): ``(table, wall s)`` or ``(message, wall s)``.
+    """The Monte Carlo itself (:func:`mimo_cmp.evaluation.montecarlo.run`): ``(table, summary, wall s)``, or
+    ``(message, None, wall s)`` if it failed.
 
     Pure (no output): it runs in a background thread while the controllers run, and
     :func:`_robustness_report` writes what it found once the comparison's own tables are out.
@@ -166,20 +167,19 @@ def _robustness_run(names, n_plants, seed, n_jobs, design_plant, nominal):
     try:
         df = montecarlo.run(list(names), None, n_plants, seed=seed, backend="joblib", n_jobs=n_jobs,
                             design_plant=design_plant, nominal=nominal)
-        montecarlo.summary(df)  # a table the summary rejects is a failed Monte Carlo
+        summ = montecarlo.summary(df)  # a table the summary rejects is a failed Monte Carlo
     except Exception as exc:  # the comparison stands without the Monte Carlo; the manifest says why
-        return f"robustness failed: {type(exc).__name__}: {exc}", time.perf_counter() - t
-    return df, time.perf_counter() - t
+        return f"robustness failed: {type(exc).__name__}: {exc}", None, time.perf_counter() - t
+    return df, summ, time.perf_counter() - t
 
 
 def _robustness_report(ctx, names, n_plants, outcome):
     """The Monte Carlo's tables, figure and manifest record from :func:`_robustness_run`'s outcome."""
-    df, wall = outcome
-    if isinstance(df, str):
+    df, summ, wall = outcome
+    if summ is None:
         ctx.log(df)
         ctx.record(robustness={"failed": df})
         return None
-    summ = montecarlo.summary(df)
     attrs = {k: v for k, v in df.attrs.items() if k != "wall_time_s"}
     ctx.record(robustness={"controllers": list(names), "n_plants": n_plants, "seed": ctx.seed, "backend": "joblib",
                            "design_plant": "design_head(truth)",
@@ -357,7 +357,7 @@ def run(ctx, args):
         ctx.log("  waiting for the Monte Carlo ...")
         mc_outcome = mc_future.result()
         mc_pool.shutdown()
-        if isinstance(mc_outcome[0], str):  # its numbers do not depend on where it runs: run it again, alone
+        if mc_outcome[1] is None:  # its numbers do not depend on where it runs: run it again, alone
             ctx.log(f"  {mc_outcome[0]} (in the background); running it again in the foreground ...")
             ctx.record(robustness_background_failure=mc_outcome[0])
             mc_outcome = _robustness_run(mc_names, mc_plants, ctx.seed, st["n_jobs"], st["dh"], st["truth"])
