@@ -6,6 +6,8 @@ noise level (in practice bit for bit, unless a reading falls on the other side o
 Speed is measured by the ``benchmark`` study, never asserted here.
 """
 
+import os
+
 import numpy as np
 import pytest
 
@@ -130,3 +132,60 @@ def test_the_pi_fast_path_is_bit_identical_to_the_vectorised_step(default_plant)
             slow = simulate(default_plant, getattr(Vectorised, table)(), sc)
             for f in FIELDS:
                 np.testing.assert_array_equal(getattr(fast, f), getattr(slow, f))
+
+
+def test_a_run_in_a_part_filled_lane_group_is_the_run_alone(default_plant, step):
+    """Lanes of 8: in a batch of 11 the last group holds runs 8-10 and five copies of run 10."""
+    from mimo_cmp.codegen import LANES
+
+    plants = perturbed_plants(default_plant, LANES + 3, 5)
+    seeds = list(range(20, 20 + LANES + 3))
+    batch = simulate(plants, IntegralSeparationPI.paper_table2(), step, seeds=seeds, engine="compiled")
+    for b in (0, LANES, LANES + 2):
+        alone = simulate(plants[b], IntegralSeparationPI.paper_table2(), step, seeds=seeds[b], engine="compiled")
+        for f in FIELDS:
+            np.testing.assert_array_equal(getattr(batch[b], f), getattr(alone, f))
+
+
+def test_the_numbers_do_not_depend_on_the_threads(default_plant, step, monkeypatch):
+    from mimo_cmp.sim.engine import PAR_MIN, compiled_library
+
+    if not compiled_library().openmp:
+        pytest.skip("compiled without OpenMP")
+    plants = perturbed_plants(default_plant, PAR_MIN + 5, 2)
+    seeds = list(range(PAR_MIN + 5))
+    out = {}
+    for n in ("1", "2"):
+        monkeypatch.setenv("MIMO_CMP_THREADS", n)
+        out[n] = simulate(plants, IntegralSeparationPI.paper_table2(), step, seeds=seeds, engine="compiled")
+        assert out[n].meta["engine"]["threads"] == int(n)
+        assert out[n].meta["engine"]["threads_reason"] == "MIMO_CMP_THREADS"
+    for f in FIELDS:
+        np.testing.assert_array_equal(getattr(out["1"], f), getattr(out["2"], f))
+
+
+def test_the_engine_threads_rule(monkeypatch):
+    from mimo_cmp.sim.engine import PAR_MIN, engine_threads
+
+    monkeypatch.delenv("MIMO_CMP_THREADS", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert engine_threads(PAR_MIN - 1) == (1, f"batch of {PAR_MIN - 1} runs (< {PAR_MIN})")
+    assert engine_threads(1000, openmp=False) == (1, "compiled without OpenMP")
+    n, why = engine_threads(1000)
+    assert why.startswith("auto:") and 1 <= n <= (os.cpu_count() or 1)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert engine_threads(1000) == (3, "OMP_NUM_THREADS")
+    monkeypatch.setenv("MIMO_CMP_THREADS", "2")
+    assert engine_threads(1000) == (2, "MIMO_CMP_THREADS")
+    for bad in ("0", "two", "-1"):
+        monkeypatch.setenv("MIMO_CMP_THREADS", bad)
+        with pytest.raises(ValueError, match="MIMO_CMP_THREADS must be a positive integer"):
+            engine_threads(1000)
+
+
+def test_the_engine_records_its_lanes_and_functions(default_plant, step):
+    from mimo_cmp.codegen import LANES
+
+    e = simulate(default_plant, IntegralSeparationPI.paper_table2(), step, engine="compiled").meta["engine"]
+    assert e["lanes"] == LANES and e["threads"] == 1
+    assert e["tanh"] in ("libm", "libmvec-sse", "libmvec-avx2", "libmvec-avx512")

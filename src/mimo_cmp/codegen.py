@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["CompiledFunction", "RawCall", "SingleThreadedBLAS", "compile_function", "compiler", "cache_dir",
-           "DEFAULT_FLAGS"]
+           "DEFAULT_FLAGS", "LANES", "LANE_PRELUDE_C", "lane_source"]
 
 #: compiler flags: optimised, position independent, no fused multiply-add contraction (the compiled
 #: function then rounds as the VM and NumPy do, operation for operation)
@@ -178,6 +178,170 @@ def compile_function(f, *, name: str | None = None, flags=DEFAULT_FLAGS, force_v
         return CompiledFunction(ext, "compiled", library=lib, compile_time_s=compile_time, compiler=cc)
     except Exception as exc:  # noqa: BLE001 - any failure falls back to the VM, and says why
         return CompiledFunction(f, "vm", reason=f"compilation failed ({type(exc).__name__}: {exc})", compiler=cc)
+
+
+#: Batch members computed together by a lane function (:func:`lane_source`): one AVX-512 vector,
+#: two AVX2 or four SSE2 vectors (the compiler splits the GCC vector type as the target needs).
+LANES = 8
+
+#: The vector type and its operations that :func:`lane_source`'s C uses (GCC/Clang vector
+#: extensions). ``tanh`` and ``exp`` are glibc's vector functions (libmvec, the widest the target
+#: has: at most 4 ulp from the correctly rounded value) when ``MV_MVEC`` is defined, else the C
+#: library's scalar ones lane by lane (then every lane is bit for bit CasADi's scalar generated
+#: code). ``min``/``max`` are CasADi's C89 ``x < y ? x : y``.
+LANE_PRELUDE_C = r"""
+#include <math.h>
+#include <string.h>
+#define MV_L @LANES@
+typedef double mv_t __attribute__((vector_size(8 * MV_L)));
+typedef long long mvl_t __attribute__((vector_size(8 * MV_L)));
+static inline mv_t mv_load(const double *p) { mv_t v; memcpy(&v, p, sizeof v); return v; }
+static inline void mv_store(double *p, mv_t v) { memcpy(p, &v, sizeof v); }
+static inline mv_t mv_set(double a) { mv_t v; for (int l = 0; l < MV_L; ++l) v[l] = a; return v; }
+static inline mv_t mv_min(mv_t x, mv_t y) { mvl_t m = (mvl_t)(x < y); return (mv_t)((m & (mvl_t)x) | (~m & (mvl_t)y)); }
+static inline mv_t mv_max(mv_t x, mv_t y) { mvl_t m = (mvl_t)(x > y); return (mv_t)((m & (mvl_t)x) | (~m & (mvl_t)y)); }
+static inline mv_t mv_sqrt(mv_t x) { mv_t r; for (int l = 0; l < MV_L; ++l) r[l] = sqrt(x[l]); return r; }
+static inline mv_t mv_log(mv_t x) { mv_t r; for (int l = 0; l < MV_L; ++l) r[l] = log(x[l]); return r; }
+static inline mv_t mv_fabs(mv_t x) { mv_t r; for (int l = 0; l < MV_L; ++l) r[l] = fabs(x[l]); return r; }
+static inline mv_t mv_floor(mv_t x) { mv_t r; for (int l = 0; l < MV_L; ++l) r[l] = floor(x[l]); return r; }
+static inline mv_t mv_ceil(mv_t x) { mv_t r; for (int l = 0; l < MV_L; ++l) r[l] = ceil(x[l]); return r; }
+/* a lane mask (all bits set or none) as 1.0 or 0.0; c ? x : 0 lane by lane */
+static inline mv_t mv_bool(mvl_t m) { return (mv_t)(m & (mvl_t)mv_set(1.0)); }
+static inline mv_t mv_ifz(mv_t c, mv_t x) { return (mv_t)((mvl_t)(c != 0) & (mvl_t)x); }
+#if defined(MV_MVEC) && defined(__AVX512F__) && MV_L % 8 == 0
+#include <immintrin.h>
+#define MV_TANH_KIND "libmvec-avx512"
+__m512d _ZGVeN8v_tanh(__m512d);
+static inline mv_t mv_tanh(mv_t x) {
+  mv_t r; __m512d a;
+  for (int l = 0; l < MV_L; l += 8) { memcpy(&a, (double *)&x + l, 64); a = _ZGVeN8v_tanh(a); memcpy((double *)&r + l, &a, 64); }
+  return r;
+}
+#elif defined(MV_MVEC) && defined(__AVX2__) && MV_L % 4 == 0
+#include <immintrin.h>
+#define MV_TANH_KIND "libmvec-avx2"
+__m256d _ZGVdN4v_tanh(__m256d);
+static inline mv_t mv_tanh(mv_t x) {
+  mv_t r; __m256d a;
+  for (int l = 0; l < MV_L; l += 4) { memcpy(&a, (double *)&x + l, 32); a = _ZGVdN4v_tanh(a); memcpy((double *)&r + l, &a, 32); }
+  return r;
+}
+#elif defined(MV_MVEC) && defined(__SSE2__) && MV_L % 2 == 0
+#include <emmintrin.h>
+#define MV_TANH_KIND "libmvec-sse"
+__m128d _ZGVbN2v_tanh(__m128d);
+static inline mv_t mv_tanh(mv_t x) {
+  mv_t r; __m128d a;
+  for (int l = 0; l < MV_L; l += 2) { memcpy(&a, (double *)&x + l, 16); a = _ZGVbN2v_tanh(a); memcpy((double *)&r + l, &a, 16); }
+  return r;
+}
+#else
+#define MV_TANH_KIND "libm"
+static inline mv_t mv_tanh(mv_t x) { mv_t r; for (int l = 0; l < MV_L; ++l) r[l] = tanh(x[l]); return r; }
+#endif
+#if defined(MV_MVEC) && defined(__AVX512F__) && MV_L % 8 == 0
+__m512d _ZGVeN8v_exp(__m512d);
+static inline mv_t mv_exp(mv_t x) {
+  mv_t r; __m512d a;
+  for (int l = 0; l < MV_L; l += 8) { memcpy(&a, (double *)&x + l, 64); a = _ZGVeN8v_exp(a); memcpy((double *)&r + l, &a, 64); }
+  return r;
+}
+#elif defined(MV_MVEC) && defined(__AVX2__) && MV_L % 4 == 0
+__m256d _ZGVdN4v_exp(__m256d);
+static inline mv_t mv_exp(mv_t x) {
+  mv_t r; __m256d a;
+  for (int l = 0; l < MV_L; l += 4) { memcpy(&a, (double *)&x + l, 32); a = _ZGVdN4v_exp(a); memcpy((double *)&r + l, &a, 32); }
+  return r;
+}
+#elif defined(MV_MVEC) && defined(__SSE2__) && MV_L % 2 == 0
+__m128d _ZGVbN2v_exp(__m128d);
+static inline mv_t mv_exp(mv_t x) {
+  mv_t r; __m128d a;
+  for (int l = 0; l < MV_L; l += 2) { memcpy(&a, (double *)&x + l, 16); a = _ZGVbN2v_exp(a); memcpy((double *)&r + l, &a, 16); }
+  return r;
+}
+#else
+static inline mv_t mv_exp(mv_t x) { mv_t r; for (int l = 0; l < MV_L; ++l) r[l] = exp(x[l]); return r; }
+#endif
+const char *mv_tanh_kind(void) { return MV_TANH_KIND; }
+"""
+
+
+def lane_source(f, name: str) -> str:
+    """C of a CasADi SX function evaluated on :data:`LANES` independent arguments at once.
+
+    CasADi's own generated code evaluates one argument per call, a chain of scalar operations
+    that one batch member cannot keep a core busy with. This function walks the same algorithm
+    (``f.instruction_*``: the operations of the SX graph, in CasADi's order) and writes each
+    scalar operation as one operation on a vector of :data:`LANES` values, one per batch member
+    (GCC vector extensions, see :data:`LANE_PRELUDE_C`, which the result must follow). Every lane
+    rounds exactly as the scalar code does (no fused multiply-add: compile with
+    ``-ffp-contract=off``), except ``tanh`` and ``exp`` where libmvec's are used.
+
+    Parameters
+    ----------
+    f : casadi.Function
+        An SX function with dense inputs and outputs.
+    name : str
+        Name of the C function: ``static void name(const double *const *in, double *const *out)``,
+        where ``in[i]`` holds input ``i`` member-minor: element ``j`` of lane ``l`` at
+        ``in[i][j * LANES + l]`` (``out`` the same).
+
+    Returns
+    -------
+    str
+        C source (the function only).
+
+    Raises
+    ------
+    ValueError
+        For a sparse input or output, or a function that is not SX.
+    NotImplementedError
+        For an operation this writer does not know (the caller then uses the scalar code).
+    """
+    import casadi as ca
+
+    if not f.is_a("SXFunction"):
+        raise ValueError(f"{f.name()} is not an SX function")
+    for k in range(f.n_in()):
+        if not f.sparsity_in(k).is_dense():
+            raise ValueError(f"input {k} of {f.name()} is sparse")
+    for k in range(f.n_out()):
+        if not f.sparsity_out(k).is_dense():
+            raise ValueError(f"output {k} of {f.name()} is sparse")
+    # the C semantics of CasADi's generated code: a comparison is 1.0 or 0.0, "c ? x : 0" takes x
+    # for any c other than 0 (NaN included), "!x" is 1.0 for x == 0 only
+    binary = {ca.OP_ADD: "{0} + {1}", ca.OP_SUB: "{0} - {1}", ca.OP_MUL: "{0} * {1}", ca.OP_DIV: "{0} / {1}",
+              ca.OP_FMIN: "mv_min({0}, {1})", ca.OP_FMAX: "mv_max({0}, {1})",
+              ca.OP_LT: "mv_bool({0} < {1})", ca.OP_LE: "mv_bool({0} <= {1})", ca.OP_EQ: "mv_bool({0} == {1})",
+              ca.OP_NE: "mv_bool({0} != {1})", ca.OP_AND: "mv_bool(({0} != 0) & ({1} != 0))",
+              ca.OP_OR: "mv_bool(({0} != 0) | ({1} != 0))", ca.OP_IF_ELSE_ZERO: "mv_ifz({0}, {1})"}
+    unary = {ca.OP_NEG: "-{0}", ca.OP_TWICE: "mv_set(2.0) * {0}", ca.OP_SQ: "{0} * {0}", ca.OP_TANH: "mv_tanh({0})",
+             ca.OP_SQRT: "mv_sqrt({0})", ca.OP_EXP: "mv_exp({0})", ca.OP_LOG: "mv_log({0})",
+             ca.OP_FABS: "mv_fabs({0})", ca.OP_FLOOR: "mv_floor({0})", ca.OP_CEIL: "mv_ceil({0})",
+             ca.OP_NOT: "mv_bool({0} == 0)", ca.OP_ASSIGN: "{0}"}
+    op_names = {getattr(ca, a): a for a in dir(ca) if a.startswith("OP_")}
+    nw = max(int(f.sz_w()), 1)
+    lines = [f"static void {name}(const double *const *in, double *const *out) {{",
+             "  mv_t " + ", ".join(f"w{i}" for i in range(nw)) + ";"]
+    for k in range(f.n_instructions()):
+        op, i, o = f.instruction_id(k), f.instruction_input(k), f.instruction_output(k)
+        if op == ca.OP_INPUT:
+            lines.append(f"  w{o[0]} = mv_load(in[{i[0]}] + {i[1]} * MV_L);")
+        elif op == ca.OP_OUTPUT:
+            lines.append(f"  mv_store(out[{o[0]}] + {o[1]} * MV_L, w{i[0]});")
+        elif op == ca.OP_CONST:
+            c = float(f.instruction_constant(k))
+            lit = c.hex() if np.isfinite(c) else ("NAN" if np.isnan(c) else ("INFINITY" if c > 0 else "-INFINITY"))
+            lines.append(f"  w{o[0]} = mv_set({lit});")
+        elif op in binary:
+            lines.append(f"  w{o[0]} = " + binary[op].format(f"w{i[0]}", f"w{i[1]}") + ";")
+        elif op in unary:
+            lines.append(f"  w{o[0]} = " + unary[op].format(f"w{i[0]}") + ";")
+        else:
+            raise NotImplementedError(f"{f.name()}: operation {op_names.get(op, op)} has no lane form")
+    lines.append("}")
+    return "\n".join(lines) + "\n"
 
 
 class RawCall:

@@ -277,20 +277,46 @@ class IntegralSeparationPI(Controller):
             self._integ = (np.zeros_like(y) if self._u0 is None
                            else np.broadcast_to(self._u0 * self.valve_gain, y.shape).copy())
         e = r - y
-        demand = self.kp * e + self._integ
-        lo, hi = self.u_min * self.valve_gain, self.u_max * self.valve_gain
-        near = np.abs(e) <= self.integral_band(r)
-        pushes_up = (demand >= hi) & (e > 0)
-        pushes_down = (demand <= lo) & (e < 0)
-        integrate = near & ~pushes_up & ~pushes_down
-        vent = r <= 0.0
-        integrate &= ~vent
-        u = np.where(vent, self.u_min, np.minimum(np.maximum(demand / self.valve_gain, self.u_min), self.u_max))
+        band, h_lo, h_hi, vent, not_vent, any_vent, (u_min, u_max, lo, hi, kp, kpki_dt) = self._set_point_terms(r)
+        demand = kp * e + self._integ
+        near = np.abs(e) <= band
+        at_hi, at_lo = demand >= hi, demand <= lo
+        # integrate inside the band, unless the demand is at a limit and the error pushes it further
+        integrate = near & ~((at_hi & (e > 0)) | (at_lo & (e < 0)))
+        u = np.minimum(np.maximum(demand / self.valve_gain, u_min), u_max)
         # the integrator update acts from the next sample on (forward Euler); outside the band it is
         # frozen, but never beyond what lets the loop come back into the band (integral_hold_range)
-        h_lo, h_hi = self.integral_hold_range(r)
-        frozen = np.minimum(np.maximum(self._integ, np.where(near, -np.inf, h_lo)), np.where(near, np.inf, h_hi))
-        self._integ = np.where(integrate, np.minimum(np.maximum(self._integ + self._kpki_dt * e, lo), hi),
-                               np.where(vent, 0.0, frozen))
-        self._info = PIStepInfo(saturated=~vent & ((demand <= lo) | (demand >= hi)), integrating=integrate)
+        frozen = np.where(near, self._integ, np.minimum(np.maximum(self._integ, h_lo), h_hi))
+        integrated = np.minimum(np.maximum(self._integ + kpki_dt * e, lo), hi)
+        saturated = at_lo | at_hi
+        if any_vent:  # a zone set to 0 vents: valve closed, integrator cleared
+            integrate &= not_vent
+            u = np.where(vent, self.u_min, u)
+            frozen = np.where(vent, 0.0, frozen)
+            saturated &= not_vent
+        self._integ = np.where(integrate, integrated, frozen)
+        self._info = PIStepInfo(saturated=saturated, integrating=integrate)
         return u
+
+    def _set_point_terms(self, r):
+        """What the vectorised :meth:`step` needs of ``r`` and the gains, kept while they stay the same.
+
+        ``integral_band(r)``, ``integral_hold_range(r)``, ``r <= 0``, its negation and whether any
+        zone vents, the limits ``u_min, u_max`` (V) and ``lo, hi`` (kPa of demand) and the gains ``Kp`` and
+        ``Kp Ki dt`` as arrays of ``r``'s shape (NumPy takes a minimum against an array three times
+        faster than against a scalar, and multiplies five times faster without broadcasting a (4,)
+        row). A batch's set points change a few times per run; the values are the same bits.
+        """
+        key = (self.kp, self._kpki_dt, self.separation, self.separation_abs, self.u_min, self.u_max, self.valve_gain)
+        c = getattr(self, "_r_terms", None)
+        if (c is not None and c[0][0] is key[0] and c[0][1] is key[1] and c[0][2:] == key[2:] and c[1].shape == r.shape
+                and np.array_equal(c[1], r)):
+            return c[2]
+        vent = r <= 0.0
+        limits = (*(np.full(r.shape, v) for v in (self.u_min, self.u_max, self.u_min * self.valve_gain,
+                                                     self.u_max * self.valve_gain)),
+                  *(np.ascontiguousarray(np.broadcast_to(g, np.broadcast_shapes(g.shape, r.shape)))
+                    for g in (self.kp, self._kpki_dt)))
+        terms = (self.integral_band(r), *self.integral_hold_range(r), vent, ~vent, bool(vent.any()), limits)
+        self._r_terms = (key, r.copy(), terms)
+        return terms

@@ -50,6 +50,18 @@ def _head_key(h):
                                  for f in h.__dataclass_fields__]).tolist())
 
 
+def _head_keys(heads):
+    """:func:`_head_key` of every head, field by field over the batch (the same keys, fewer calls)."""
+    if len({type(h) for h in heads}) != 1:
+        return [_head_key(h) for h in heads]
+    try:
+        cols = [np.array([np.ravel(np.asarray(getattr(h, f), dtype=float)) for h in heads]).reshape(len(heads), -1)
+                for f in heads[0].__dataclass_fields__]
+    except ValueError:  # fields of different sizes in different heads
+        return [_head_key(h) for h in heads]
+    return [tuple(row) for row in np.concatenate(cols, axis=1).tolist()]
+
+
 _RATES: dict = {}
 _RATES_MAX = 4096
 
@@ -101,13 +113,15 @@ def fastest_rates(heads, points) -> np.ndarray:
     -------
     (B,) ndarray, 1/s
     """
-    keys, todo = [], {}
-    for h, pts in zip(heads, points):
-        hk = _head_key(h)
-        pts = np.unique(np.round(np.atleast_2d(np.asarray(pts, dtype=float)), 6), axis=0)
+    keys, todo, distinct = [], {}, {}
+    for h, hk, pts in zip(heads, _head_keys(heads), points):
+        pts = np.atleast_2d(np.asarray(pts, dtype=float))
+        pk = (pts.shape, pts.tobytes())  # a batch shares a few point sets: each is made unique once
+        if pk not in distinct:
+            distinct[pk] = [(p, p.tobytes()) for p in np.unique(np.round(pts, 6), axis=0)]
         row = []
-        for p in pts:
-            key = (hk, p.tobytes())
+        for p, pb in distinct[pk]:
+            key = (hk, pb)
             row.append(key)
             if key not in _RATES and key not in todo:
                 todo[key] = (h, p)
@@ -190,7 +204,10 @@ def check_run(plants, scenarios, *, n_substeps: int) -> dict:
         warnings.warn(msg, SensorRangeWarning, stacklevel=3)
     # the integrator step against the fastest mode, at the run's operating points
     h = dt / n_substeps
-    rates = fastest_rates([pl.head for pl in plants], [np.vstack([sc.p0[None, :], sc.setpoints]) for sc in scenarios])
+    points = {}  # a batch often repeats one scenario object
+    rates = fastest_rates([pl.head for pl in plants],
+                          [points[id(sc)] if id(sc) in points else
+                           points.setdefault(id(sc), np.vstack([sc.p0[None, :], sc.setpoints])) for sc in scenarios])
     worst_b = int(np.argmax(rates))
     worst = float(rates[worst_b])
     z = h * worst

@@ -54,7 +54,7 @@ from mimo_cmp.sim.events import EventSchedule
 from mimo_cmp.sim.result import SimResult
 from mimo_cmp.sim.scenario import Scenario
 
-__all__ = ["simulate", "rk4", "noise_matrix", "initial_pressures", "ENGINES"]
+__all__ = ["simulate", "rk4", "noise_matrix", "noise_by_run", "initial_pressures", "ENGINES"]
 
 #: what ``simulate(engine=...)`` accepts
 ENGINES = ("auto", "compiled", "numpy")
@@ -89,16 +89,23 @@ def _describe_all(scenarios):
     return [done[id(sc)] if id(sc) in done else done.setdefault(id(sc), sc.to_dict()) for sc in scenarios]
 
 
-def noise_matrix(seeds, n_steps, std):
-    """Sensor noise of a batch, ``(n_steps, B, 4)`` kPa, one generator per seed.
+def noise_by_run(seeds, n_steps, std):
+    """Sensor noise of a batch, run-major: ``(B, n_steps, 4)`` kPa, one generator per seed.
 
-    Run ``b`` draws from ``numpy.random.default_rng(seeds[b])`` only, so a run
-    gets the same noise alone as inside any batch.
+    Run ``b`` draws from ``numpy.random.default_rng(seeds[b])`` only, so a run gets the same
+    noise alone as inside any batch. (Each run's draws are written where they are drawn; the
+    engines read this layout.)
     """
-    out = np.empty((n_steps, len(seeds), 4))
+    out = np.empty((len(seeds), n_steps, 4))
     for b, s in enumerate(seeds):
-        out[:, b, :] = np.random.default_rng(int(s)).standard_normal((n_steps, 4))
-    return out * std
+        np.random.default_rng(int(s)).standard_normal((n_steps, 4), out=out[b])
+    out *= std
+    return out
+
+
+def noise_matrix(seeds, n_steps, std):
+    """Sensor noise of a batch, ``(n_steps, B, 4)`` kPa: :func:`noise_by_run`, time-major."""
+    return np.ascontiguousarray(noise_by_run(seeds, n_steps, std).transpose(1, 0, 2))
 
 
 def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = SIM_SUBSTEPS, delay: int = 0,
@@ -190,7 +197,7 @@ def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = SIM_S
     refs = {}  # a batch often repeats one scenario object: its schedule is evaluated once
     ref = np.stack([refs[id(sc)] if id(sc) in refs else refs.setdefault(id(sc), sc.reference(t))
                     for sc in scenarios], axis=1)  # (n, B, 4)
-    noise = noise_matrix(seed_list, n, sen.noise_std)
+    noise = noise_by_run(seed_list, n, sen.noise_std)
     if sen.offset_max or sen.span_max or sen.drift_max:
         offset0, span, drift = sensor_errors(seed_list, sen)
     else:

@@ -26,7 +26,9 @@ the batch wall time (< 2 s); ``benchmark_acceptance`` lists them with the load.
 
 from __future__ import annotations
 
+import contextlib
 import inspect
+import os
 
 import numpy as np
 import pandas as pd
@@ -48,9 +50,25 @@ from mimo_cmp.evaluation.baselines import (
     solve_ivp_integrator,
 )
 from mimo_cmp.plants.params import Plant
+from mimo_cmp.sim.engine import THREADS_ENV
 from mimo_cmp.sim.simulator import simulate
 from mimo_cmp.studies.options import positive_float, positive_int
 from mimo_cmp.validation import InputValueError
+
+
+@contextlib.contextmanager
+def _env(name, value):
+    """``os.environ[name] = value`` inside the block, the previous state after it."""
+    old = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = old
+
 
 DESCRIPTION = "Wall time of simulate (single run, 1000-run batch) vs per-sample solve_ivp and python-control"
 
@@ -125,6 +143,16 @@ def run(ctx, args) -> None:
     # (the batch is timed once: it is long enough not to need repeats)
     if not np.all(np.isfinite(res_b.p)):
         raise FloatingPointError("non-finite pressures in the batch")
+    threads_b = res_b.meta["engine"].get("threads", 1)
+    # (b') the same batch on one thread, when (b) had more: what the threads gave (the same numbers)
+    t_batch1 = c_batch1 = None
+    if threads_b > 1:
+        ctx.log(f"(b') the same batch on one thread ((b) used {threads_b}: {res_b.meta['engine']['threads_reason']})")
+        with _env(THREADS_ENV, "1"):
+            t_batch1, c_batch1, res_b1 = timed(lambda: simulate(plants, controller, sc, seeds=seeds,
+                                                                n_substeps=n_sub), 1)
+        if not np.array_equal(res_b1.p, res_b.p):
+            raise AssertionError("the batch gave other numbers on one thread: the engine is broken")
 
     # (c) solve_ivp per sample
     ctx.log(f"(c) solve_ivp per sample, {h_ivp:g} s")
@@ -172,8 +200,11 @@ def run(ctx, args) -> None:
         ("simulate, NumPy engine, one run", t_np, t_np / t_single, 1, c_np,
          f"the fallback (MIMO_CMP_NO_COMPILE=1); best of {repeats}"),
         (f"simulate, batch of {n_batch} (one call)", t_batch, 1.0, n_batch, c_batch,
-         f"{res_b.meta['engine']['mode']} engine; perturbed plants, distinct noise seeds; one repeat; "
-         f"{1e3 * t_batch / n_batch:.3g} ms per run"),
+         f"{res_b.meta['engine']['mode']} engine, {threads_b} thread(s) ({res_b.meta['engine'].get('threads_reason', '')}); "
+         f"perturbed plants, distinct noise seeds; one repeat; {1e3 * t_batch / n_batch:.3g} ms per run"),
+        *([] if t_batch1 is None else [
+            (f"simulate, batch of {n_batch}, one thread", t_batch1, t_batch1 / t_batch, n_batch, c_batch1,
+             "MIMO_CMP_THREADS=1; the same numbers bit for bit; one repeat")]),
         ("solve_ivp per sample, one run", t_ivp, t_ivp / t_single, 1, float("nan"),
          f"RK45 rtol 1e-6 atol 1e-8 over each [t_k, t_k+dt]; best of {repeats}" + scaled(h_ivp)),
         ("python-control per sample, one run", t_ctl, t_ctl / t_single, 1, float("nan"),
@@ -210,6 +241,9 @@ def run(ctx, args) -> None:
         (f"batch of {n_batch} runs, wall time, s", t_batch, "< 2 s" if n_batch == 1000 else "(1000 runs: < 2 s)",
          bool(t_batch < 2.0) if n_batch == 1000 else None),
         (f"batch of {n_batch} runs, CPU time of this process, s", c_batch, "(reported)", None),
+        (f"batch of {n_batch} runs, engine threads", threads_b, res_b.meta["engine"].get("threads_reason", ""), None),
+        *([] if t_batch1 is None else [
+            (f"batch of {n_batch} runs on one thread, wall time, s", t_batch1, "(reported)", None)]),
         ("open-loop error against DOP853 1e-12, kPa", dp_sim_ref, "<= 0.005", bool(dp_sim_ref <= 0.005)),
         ("load average (1 min) at start / end, on this many processors",
          float("nan") if load_start is None else load_start,
@@ -236,6 +270,7 @@ def run(ctx, args) -> None:
         baseline_horizon_s={"solve_ivp": h_ivp, "python_control": h_ctl},
         repeats_best_of=repeats,
         wall_time_s={"simulate_single": t_single, "simulate_single_numpy": t_np, "simulate_batch": t_batch,
+                     "simulate_batch_one_thread": t_batch1,
                      "solve_ivp_single_measured": t_ivp_h, "python_control_single_measured": t_ctl_h},
         cpu_time_s={"simulate_single": c_single, "simulate_single_numpy": c_np, "simulate_batch": c_batch},
         ratio_python_control_to_simulate=ratio_ctl,
