@@ -178,10 +178,16 @@ def check_run(plants, scenarios, *, n_substeps: int) -> dict:
     out = {"warnings": []}
     # set pressures (and initial pressures) against what the valves and the sensor allow
     top = 0.0
+    highest = {}  # a batch often repeats one scenario object
     for pl, sc in zip(plants, scenarios):
         reach = reach_kpa(pl.head, act)
         top = max(top, float(np.max(reach)))
-        for what, vals in (("set pressure", np.max(sc.setpoints, axis=0)), ("initial pressure p0", sc.p0)):
+        if id(sc) not in highest:
+            highest[id(sc)] = (np.max(sc.setpoints, axis=0), np.asarray(sc.p0, dtype=float))
+        hi_sp, p0 = highest[id(sc)]
+        if (hi_sp <= reach + 1e-9).all() and (p0 <= reach + 1e-9).all() and max(hi_sp.max(), p0.max()) < sen.p_max:
+            continue  # the usual case; the loop below finds what fails, with its message
+        for what, vals in (("set pressure", hi_sp), ("initial pressure p0", p0)):
             for z in range(4):
                 v = float(vals[z])
                 if v > reach[z] + 1e-9:
