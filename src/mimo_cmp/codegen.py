@@ -200,68 +200,43 @@ static inline void mv_store(double *p, mv_t v) { memcpy(p, &v, sizeof v); }
 static inline mv_t mv_set(double a) { mv_t v; for (int l = 0; l < MV_L; ++l) v[l] = a; return v; }
 static inline mv_t mv_min(mv_t x, mv_t y) { mvl_t m = (mvl_t)(x < y); return (mv_t)((m & (mvl_t)x) | (~m & (mvl_t)y)); }
 static inline mv_t mv_max(mv_t x, mv_t y) { mvl_t m = (mvl_t)(x > y); return (mv_t)((m & (mvl_t)x) | (~m & (mvl_t)y)); }
-static inline mv_t mv_sqrt(mv_t x) { mv_t r; for (int l = 0; l < MV_L; ++l) r[l] = sqrt(x[l]); return r; }
-static inline mv_t mv_log(mv_t x) { mv_t r; for (int l = 0; l < MV_L; ++l) r[l] = log(x[l]); return r; }
-static inline mv_t mv_fabs(mv_t x) { mv_t r; for (int l = 0; l < MV_L; ++l) r[l] = fabs(x[l]); return r; }
-static inline mv_t mv_floor(mv_t x) { mv_t r; for (int l = 0; l < MV_L; ++l) r[l] = floor(x[l]); return r; }
-static inline mv_t mv_ceil(mv_t x) { mv_t r; for (int l = 0; l < MV_L; ++l) r[l] = ceil(x[l]); return r; }
+/* a C library function lane by lane; a libmvec function of W lanes (type T) on each W lanes */
+#define MV_SCALAR(fn) \
+  static inline mv_t mv_##fn(mv_t x) { mv_t r; for (int l = 0; l < MV_L; ++l) r[l] = fn(x[l]); return r; }
+#define MV_VECTOR(fn, vfn, W, T) \
+  T vfn(T); \
+  static inline mv_t mv_##fn(mv_t x) { \
+    mv_t r; T a; \
+    for (int l = 0; l < MV_L; l += W) { memcpy(&a, (double *)&x + l, 8 * W); a = vfn(a); memcpy((double *)&r + l, &a, 8 * W); } \
+    return r; \
+  }
+MV_SCALAR(sqrt)
+MV_SCALAR(log)
+MV_SCALAR(fabs)
+MV_SCALAR(floor)
+MV_SCALAR(ceil)
 /* a lane mask (all bits set or none) as 1.0 or 0.0; c ? x : 0 lane by lane */
 static inline mv_t mv_bool(mvl_t m) { return (mv_t)(m & (mvl_t)mv_set(1.0)); }
 static inline mv_t mv_ifz(mv_t c, mv_t x) { return (mv_t)((mvl_t)(c != 0) & (mvl_t)x); }
 #if defined(MV_MVEC) && defined(__AVX512F__) && MV_L % 8 == 0
 #include <immintrin.h>
 #define MV_TANH_KIND "libmvec-avx512"
-__m512d _ZGVeN8v_tanh(__m512d);
-static inline mv_t mv_tanh(mv_t x) {
-  mv_t r; __m512d a;
-  for (int l = 0; l < MV_L; l += 8) { memcpy(&a, (double *)&x + l, 64); a = _ZGVeN8v_tanh(a); memcpy((double *)&r + l, &a, 64); }
-  return r;
-}
+MV_VECTOR(tanh, _ZGVeN8v_tanh, 8, __m512d)
+MV_VECTOR(exp, _ZGVeN8v_exp, 8, __m512d)
 #elif defined(MV_MVEC) && defined(__AVX2__) && MV_L % 4 == 0
 #include <immintrin.h>
 #define MV_TANH_KIND "libmvec-avx2"
-__m256d _ZGVdN4v_tanh(__m256d);
-static inline mv_t mv_tanh(mv_t x) {
-  mv_t r; __m256d a;
-  for (int l = 0; l < MV_L; l += 4) { memcpy(&a, (double *)&x + l, 32); a = _ZGVdN4v_tanh(a); memcpy((double *)&r + l, &a, 32); }
-  return r;
-}
+MV_VECTOR(tanh, _ZGVdN4v_tanh, 4, __m256d)
+MV_VECTOR(exp, _ZGVdN4v_exp, 4, __m256d)
 #elif defined(MV_MVEC) && defined(__SSE2__) && MV_L % 2 == 0
 #include <emmintrin.h>
 #define MV_TANH_KIND "libmvec-sse"
-__m128d _ZGVbN2v_tanh(__m128d);
-static inline mv_t mv_tanh(mv_t x) {
-  mv_t r; __m128d a;
-  for (int l = 0; l < MV_L; l += 2) { memcpy(&a, (double *)&x + l, 16); a = _ZGVbN2v_tanh(a); memcpy((double *)&r + l, &a, 16); }
-  return r;
-}
+MV_VECTOR(tanh, _ZGVbN2v_tanh, 2, __m128d)
+MV_VECTOR(exp, _ZGVbN2v_exp, 2, __m128d)
 #else
 #define MV_TANH_KIND "libm"
-static inline mv_t mv_tanh(mv_t x) { mv_t r; for (int l = 0; l < MV_L; ++l) r[l] = tanh(x[l]); return r; }
-#endif
-#if defined(MV_MVEC) && defined(__AVX512F__) && MV_L % 8 == 0
-__m512d _ZGVeN8v_exp(__m512d);
-static inline mv_t mv_exp(mv_t x) {
-  mv_t r; __m512d a;
-  for (int l = 0; l < MV_L; l += 8) { memcpy(&a, (double *)&x + l, 64); a = _ZGVeN8v_exp(a); memcpy((double *)&r + l, &a, 64); }
-  return r;
-}
-#elif defined(MV_MVEC) && defined(__AVX2__) && MV_L % 4 == 0
-__m256d _ZGVdN4v_exp(__m256d);
-static inline mv_t mv_exp(mv_t x) {
-  mv_t r; __m256d a;
-  for (int l = 0; l < MV_L; l += 4) { memcpy(&a, (double *)&x + l, 32); a = _ZGVdN4v_exp(a); memcpy((double *)&r + l, &a, 32); }
-  return r;
-}
-#elif defined(MV_MVEC) && defined(__SSE2__) && MV_L % 2 == 0
-__m128d _ZGVbN2v_exp(__m128d);
-static inline mv_t mv_exp(mv_t x) {
-  mv_t r; __m128d a;
-  for (int l = 0; l < MV_L; l += 2) { memcpy(&a, (double *)&x + l, 16); a = _ZGVbN2v_exp(a); memcpy((double *)&r + l, &a, 16); }
-  return r;
-}
-#else
-static inline mv_t mv_exp(mv_t x) { mv_t r; for (int l = 0; l < MV_L; ++l) r[l] = exp(x[l]); return r; }
+MV_SCALAR(tanh)
+MV_SCALAR(exp)
 #endif
 const char *mv_tanh_kind(void) { return MV_TANH_KIND; }
 """

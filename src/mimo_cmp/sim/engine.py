@@ -542,7 +542,13 @@ def _cached_library(cc, disabled):
                     cmd = [cc, *flags, *native, *omp, *(("-DMV_MVEC",) if mvec else ()), str(src), "-o",
                            str(tmp_lib), *(("-lmvec",) if mvec else ()), "-lm"]
                     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-                    return "" if proc.returncode == 0 else f"{Path(cc).name} failed: {proc.stderr.strip()[-400:]}"
+                    if proc.returncode != 0:
+                        return f"{Path(cc).name} failed: {proc.stderr.strip()[-400:]}"
+                    try:  # a shared library links with undefined symbols (an older libmvec): load it to know
+                        ctypes.CDLL(str(tmp_lib))
+                    except OSError as exc:
+                        return f"the library does not load: {exc}"
+                    return ""
 
                 # with OpenMP if the compiler has it (threads over lane groups), and glibc's vector
                 # tanh if the C library has it; else without, one after the other
