@@ -84,6 +84,9 @@ def test_realtime_table_and_latency_rows_on_cheap_controllers():
     assert list(rt["controller"]) == names
     assert (rt["step_p99_us"] >= rt["step_median_us"]).all() and (rt["n_steps"] == 149).all()
     assert (rt["real_time"] == (rt["step_p99_us"] < rt["budget_us"])).all()
+    # the machine's speed beside each run: a positive time, and the p99 in its units
+    assert (rt["reference_us"] > 0).all() and np.isfinite(rt["reference_us"]).all()
+    np.testing.assert_allclose(rt["p99_over_reference"], rt["step_p99_us"] / rt["reference_us"], rtol=1e-12)
     lat = latency_rows(names, controllers, entries, truth, dh, table, delay=1)
     assert len(lat) == 4 and set(lat["scenario"]) == {e.name for e in entries}
     # the delay-free column is the comparison's own number
@@ -104,3 +107,12 @@ def test_realtime_table_and_latency_rows_on_cheap_controllers():
     # one sample of delay is a real change of the closed loop
     assert not np.allclose(lat["no_delay"], lat["delay_1"])
     assert make("pi_paper_t2", dh).capabilities.cost == "negligible"
+
+
+def test_the_reference_workload_is_a_positive_time_and_checks_its_input():
+    from mimo_cmp.evaluation.realtime import reference_us
+
+    t = [reference_us(repeats=5) for _ in range(2)]
+    assert all(0 < v < 1e6 for v in t)
+    with pytest.raises((TypeError, ValueError), match="repeats"):
+        reference_us(repeats=0)

@@ -10,7 +10,11 @@ not counted.
 
 The times depend on the machine and on what else runs on it: they are reported in
 ``realtime.csv`` with the machine's load, never in the deterministic tables, and the
-verdict says on which machine it was measured. :func:`latency_rows` shows what one sample
+verdict says on which machine it was measured. Beside each controller's run the table times a
+fixed reference workload (:func:`reference_us`: the dense linear algebra and the small NumPy
+operations an MPC step is made of) on the same machine at the same moment, so that
+``p99_over_reference`` compares runs made on different machines or under different loads (the
+verdict itself stays in microseconds: the head's sample time is). :func:`latency_rows` shows what one sample
 of computation delay (:func:`~mimo_cmp.sim.simulator.simulate`'s ``delay``) does to chosen
 controllers.
 """
@@ -19,6 +23,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 
 import numpy as np
 
@@ -26,7 +31,7 @@ from mimo_cmp.evaluation.ranking import PRIMARY
 from mimo_cmp.evaluation.table import controller_rows, told, wall_limit_needed
 from mimo_cmp.sim.simulator import simulate
 
-__all__ = ["BUDGET_FRACTION", "step_times", "realtime_table", "best_realtime", "latency_rows"]
+__all__ = ["BUDGET_FRACTION", "step_times", "reference_us", "realtime_table", "best_realtime", "latency_rows"]
 
 #: a controller is real-time when its p99 step time is under this fraction of the sample time
 BUDGET_FRACTION = 0.5
@@ -46,6 +51,47 @@ def step_times(name, ctrl, truth, design, scenario) -> dict:
     st = res.step_time[1:] * 1e6
     return {"step_median_us": float(np.median(st)), "step_p99_us": float(np.percentile(st, 99)),
             "step_max_us": float(np.max(st)), "n_steps": int(st.size)}
+
+
+def reference_us(repeats: int = 100) -> float:
+    """Median wall time, us, of a fixed reference workload on this machine now (the speed index).
+
+    The workload is the kind of work an MPC step does: a Cholesky factorisation of an 80 x 80
+    symmetric positive definite matrix, two triangular solves and a matrix-vector product
+    (LAPACK/BLAS on one thread, :class:`~mimo_cmp.codegen.SingleThreadedBLAS`), and twenty NumPy
+    operations on vectors of 80. The matrices are the same on every call (seed 0).
+
+    Parameters
+    ----------
+    repeats : int
+        Timed repetitions (after one untimed); the median is returned.
+
+    Returns
+    -------
+    float, us
+    """
+    import scipy.linalg as sla
+
+    from mimo_cmp import codegen
+    from mimo_cmp.validation import positive_int
+
+    repeats = positive_int("repeats", repeats)
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((80, 80))
+    spd = a @ a.T + 80.0 * np.eye(80)
+    b = rng.standard_normal(80)
+    times = np.empty(repeats)
+    with codegen.SingleThreadedBLAS():
+        for k in range(-1, repeats):
+            t0 = time.perf_counter()
+            chol = sla.cho_factor(spd, lower=False, check_finite=False)
+            x = sla.cho_solve(chol, b, check_finite=False)
+            v = spd @ x
+            for _ in range(10):
+                v = np.minimum(np.maximum(v, -1.0), 1.0)
+            if k >= 0:
+                times[k] = time.perf_counter() - t0
+    return float(np.median(times) * 1e6)
 
 
 def _load():
@@ -73,7 +119,8 @@ def realtime_table(controllers, truth, design, scenario, *, dt=None, log=None):
     pandas.DataFrame
         ``controller``, ``cost_class``, ``step_median_us``, ``step_p99_us``, ``step_max_us``, ``budget_us``
         (:data:`BUDGET_FRACTION` x dt), ``real_time`` (p99 under the budget), ``margin`` (budget / p99),
-        ``load_1min`` (the machine's load average while it was measured).
+        ``load_1min`` (the machine's load average while it was measured), ``reference_us`` (:func:`reference_us`
+        timed just before the controller's run) and ``p99_over_reference`` (the p99 in units of it).
     """
     import pandas as pd
 
@@ -81,10 +128,11 @@ def realtime_table(controllers, truth, design, scenario, *, dt=None, log=None):
     budget = BUDGET_FRACTION * dt * 1e6
     rows = []
     for name, c in controllers.items():
+        ref = reference_us()
         t = step_times(name, c, truth, design, scenario)
         rows.append({"controller": name, "cost_class": c.capabilities.cost, **t, "budget_us": budget,
                      "real_time": bool(t["step_p99_us"] < budget), "margin": budget / t["step_p99_us"],
-                     "load_1min": _load()})
+                     "load_1min": _load(), "reference_us": ref, "p99_over_reference": t["step_p99_us"] / ref})
         if log is not None:
             log(f"  {name}: step median {t['step_median_us']:.0f} us, p99 {t['step_p99_us']:.0f} us")
     return pd.DataFrame(rows)

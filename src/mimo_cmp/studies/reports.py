@@ -32,7 +32,13 @@ def _realtime_section(realtime, best, latency) -> list:
                   f"{best['margin']:.1f}x), position {best['position']} of the ranking (mean rank "
                   f"{best['mean_rank']:.2f}, {best['n_wins']} wins). {lead}{nxt}.", ""]
     load = realtime["load_1min"].iloc[0]
-    parts += [f"Step times on one run (machine dependent; 1-minute load average {load} while measured):", "",
+    speed = ""
+    if "reference_us" in realtime:
+        speed = (f"; the reference workload, timed before each run, took {realtime['reference_us'].median():.0f} us "
+                 f"(median; {realtime['reference_us'].min():.0f}-{realtime['reference_us'].max():.0f}): "
+                 "`p99_over_reference` compares runs on other machines or loads, "
+                 "`mimo_cmp.evaluation.realtime.reference_us`")
+    parts += [f"Step times on one run (machine dependent; 1-minute load average {load} while measured{speed}):", "",
               markdown_table(realtime, floatfmt="{:.4g}")]
     if latency is not None:
         parts += ["### One sample of computation delay", "",
