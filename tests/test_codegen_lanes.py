@@ -14,7 +14,7 @@ import pytest
 
 from mimo_cmp import codegen
 
-pytestmark = pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler")
+needs_cc = pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler")
 
 L = codegen.LANES
 
@@ -70,6 +70,7 @@ def _inputs(seed):
     return a, b
 
 
+@needs_cc
 @pytest.mark.parametrize("mvec", [False, True], ids=["libm", "libmvec"])
 def test_every_lane_is_the_casadi_function_of_its_argument(tmp_path, mvec):
     f = _every_op()
