@@ -341,19 +341,21 @@ PARAM_LAYOUT = tuple([(name, N_ZONES) for name in _ZONE_FIELDS] + [(name, N_WALL
 N_PARAMS = sum(n for _, n in PARAM_LAYOUT)
 
 
-def param_matrix(heads) -> np.ndarray:
+def param_matrix(heads, prepared=None) -> np.ndarray:
     """The head parameters of a batch as rows of the engine's parameter vector.
 
     Parameters
     ----------
     heads : sequence of HeadParams (length B)
+    prepared : namespace, optional
+        ``prepare(heads)``, if the caller has it already (the same numbers).
 
     Returns
     -------
     (B, N_PARAMS) ndarray, C-contiguous; columns in the order of :data:`PARAM_LAYOUT`.
     """
     heads = list(heads)
-    ns = vars(prepare(heads))
+    ns = vars(prepare(heads) if prepared is None else prepared)
     return np.ascontiguousarray(np.concatenate([np.asarray(ns[name], dtype=float).reshape(len(heads), n)
                                                 for name, n in PARAM_LAYOUT], axis=1))
 

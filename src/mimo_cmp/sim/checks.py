@@ -55,9 +55,9 @@ def _head_keys(heads):
     if len({type(h) for h in heads}) != 1:
         return [_head_key(h) for h in heads]
     try:
-        cols = [np.array([np.ravel(np.asarray(getattr(h, f), dtype=float)) for h in heads]).reshape(len(heads), -1)
+        cols = [np.array([getattr(h, f) for h in heads], dtype=float).reshape(len(heads), -1)
                 for f in heads[0].__dataclass_fields__]
-    except ValueError:  # fields of different sizes in different heads
+    except (ValueError, TypeError):  # fields of different sizes in different heads
         return [_head_key(h) for h in heads]
     return [tuple(row) for row in np.concatenate(cols, axis=1).tolist()]
 
@@ -135,6 +135,31 @@ def fastest_rates(heads, points) -> np.ndarray:
     return np.array([max(_RATES[k] for k in row) for row in keys])
 
 
+def _run_points(scenarios):
+    """Each scenario's operating points for the integrator check: its initial and set pressures, kPa."""
+    points = {}  # a batch often repeats one scenario object
+    return [points[id(sc)] if id(sc) in points else points.setdefault(id(sc), np.vstack([sc.p0[None, :], sc.setpoints]))
+            for sc in scenarios]
+
+
+def warm_rates(plants, scenarios) -> None:
+    """Fill the cache of :func:`fastest_rates` for a run's heads and points; never raises.
+
+    :func:`~mimo_cmp.sim.simulator.simulate` calls it in a thread for a large batch while the noise
+    is drawn; :func:`check_run` then finds the rates cached (and raises, if anything is wrong,
+    where it is called).
+    """
+    from mimo_cmp.codegen import SingleThreadedBLAS
+
+    try:
+        # one BLAS thread (15 x 15 eigenproblems gain nothing from more, and BLAS threads left spinning
+        # would take the core the engine's threads are about to use)
+        with SingleThreadedBLAS():
+            fastest_rates([pl.head for pl in plants], _run_points(scenarios))
+    except Exception:  # noqa: BLE001 - the check proper runs afterwards and reports
+        pass
+
+
 def min_substeps(rate, dt) -> int:
     """Smallest number of RK4 steps per sample with ``(dt / n) rate <= RK4_Z_MAX``."""
     return max(1, math.ceil(dt * rate / RK4_Z_MAX - 1e-12))
@@ -210,10 +235,7 @@ def check_run(plants, scenarios, *, n_substeps: int) -> dict:
         warnings.warn(msg, SensorRangeWarning, stacklevel=3)
     # the integrator step against the fastest mode, at the run's operating points
     h = dt / n_substeps
-    points = {}  # a batch often repeats one scenario object
-    rates = fastest_rates([pl.head for pl in plants],
-                          [points[id(sc)] if id(sc) in points else
-                           points.setdefault(id(sc), np.vstack([sc.p0[None, :], sc.setpoints])) for sc in scenarios])
+    rates = fastest_rates([pl.head for pl in plants], _run_points(scenarios))
     worst_b = int(np.argmax(rates))
     worst = float(rates[worst_b])
     z = h * worst

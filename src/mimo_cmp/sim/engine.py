@@ -81,6 +81,8 @@ class EngineSetup:
     n_substeps, delay : int
     ev : EventSchedule
     record_states : bool
+    prm : namespace, optional
+        ``prepare(heads)``, if the caller has it (the same numbers; saves preparing them again).
     """
 
     heads: list
@@ -98,6 +100,7 @@ class EngineSetup:
     delay: int
     ev: object
     record_states: bool
+    prm: object = None
 
 
 class _Buffers:
@@ -136,7 +139,7 @@ class NumpyEngine:
         self.s = setup
         self.reason = reason
         self.buf = _Buffers(setup)
-        self.prm = prepare(list(setup.heads))
+        self.prm = prepare(list(setup.heads)) if setup.prm is None else setup.prm
         self.x = np.array(setup.x0, dtype=float, copy=True)
         self.valve = act_mod.Valve(setup.act)
         self.valve.reset(setup.u0)
@@ -303,7 +306,9 @@ typedef struct {
 } mimo_ctx;
 
 /* batches at least this large are split over threads (OpenMP, if compiled in): every member is
-   computed by one thread alone, so the results do not depend on the number of threads */
+   computed by one thread alone, so the results do not depend on the number of threads; the groups
+   are handed out four at a time, so a thread the machine takes away for a while leaves its share
+   to the others instead of holding the whole sample up */
 #define PAR_MIN 64
 
 /* 1 where OpenMP is compiled in, else 0 */
@@ -358,7 +363,7 @@ static long long read_group(mimo_ctx* c, long long k, long long g) {
 /* the sensors' reading at sample k of every member; returns the readings at the upper rail */
 long long mimo_read(mimo_ctx* c, long long k) {
   long long G = (c->B + MV_L - 1) / MV_L, count = 0;
-  #pragma omp parallel for schedule(static) if (c->B >= PAR_MIN) num_threads(c->threads) reduction(+:count)
+  #pragma omp parallel for schedule(dynamic, 4) if (c->B >= PAR_MIN) num_threads(c->threads) reduction(+:count)
   for (long long g = 0; g < G; ++g) count += read_group(c, k, g);
   return count;
 }
@@ -372,7 +377,7 @@ long long mimo_advance(mimo_ctx* c, long long k) {
     const double *u = (k >= c->delay) ? c->u_rec + ((k - c->delay) * B + b) * 4 : c->u0 + b * 4;
     for (int i = 0; i < 4; ++i) if (!isfinite(u[i])) { c->bad_member = b; return -2; }
   }
-  #pragma omp parallel for schedule(static) if (B >= PAR_MIN) num_threads(c->threads) reduction(|:bad) \
+  #pragma omp parallel for schedule(dynamic, 4) if (B >= PAR_MIN) num_threads(c->threads) reduction(|:bad) \
     reduction(+:count)
   for (long long g = 0; g < G; ++g) {
     double UC[4 * MV_L], UE[4 * MV_L], UH[4 * MV_L], AP[5 * MV_L], UE2[4 * MV_L], UH2[4 * MV_L];
@@ -623,7 +628,7 @@ class CompiledEngine:
         self._u_eff = np.array(s.u0, dtype=float, order="C", copy=True)
         self._u_h = self._u_eff.copy()
         self._u0 = _c(s.u0)
-        self._theta = param_matrix(s.heads)
+        self._theta = param_matrix(s.heads, s.prm)
         # by lane group (groups, N_PARAMS, LANES), the last group filled up with the last head
         L = codegen.LANES
         G = -(-B // L)

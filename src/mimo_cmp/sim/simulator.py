@@ -39,6 +39,7 @@ studies of the integrator itself.
 
 from __future__ import annotations
 
+import threading
 import time as _time
 from collections.abc import Sequence
 
@@ -48,7 +49,7 @@ from mimo_cmp import validation
 from mimo_cmp.plants.actuators import held_reading_inverse, saturate_command, sensor_errors
 from mimo_cmp.plants.head import SIM_SUBSTEPS, SL_P, prepare, steady_state
 from mimo_cmp.plants.params import Plant
-from mimo_cmp.sim.checks import check_run
+from mimo_cmp.sim.checks import check_run, warm_rates
 from mimo_cmp.sim.engine import EngineSetup, make_engine, rk4
 from mimo_cmp.sim.events import EventSchedule
 from mimo_cmp.sim.result import SimResult
@@ -87,6 +88,11 @@ def initial_pressures(p0, offset0, span):
 def _describe_all(scenarios):
     done = {}
     return [done[id(sc)] if id(sc) in done else done.setdefault(id(sc), sc.to_dict()) for sc in scenarios]
+
+
+#: batches of at least this many runs linearise their heads for the integrator check in a thread
+#: (:func:`~mimo_cmp.sim.checks.warm_rates`) while the noise is drawn
+WARM_RATES_MIN = 64
 
 
 def noise_by_run(seeds, n_steps, std):
@@ -189,27 +195,38 @@ def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = SIM_S
     engine = validation.choice("engine", engine, ENGINES)
     if abs(controller.dt - scenario.dt) > 1e-12:
         raise ValueError(f"controller dt {controller.dt} s differs from scenario dt {scenario.dt} s")
-    checks = check_run(plants, scenarios, n_substeps=n_substeps)
-
+    # a large batch's heads are linearised for the integrator check on the other core while the noise is
+    # drawn (LAPACK and NumPy release the GIL); the check itself runs here, on the cached rates
+    warm = None
+    if B >= WARM_RATES_MIN:
+        warm = threading.Thread(target=warm_rates, args=(plants, scenarios), name="mimo_cmp-check", daemon=True)
+        warm.start()
     heads = [p.head for p in plants]
     n = scenario.n_steps
     t = scenario.time()
-    refs = {}  # a batch often repeats one scenario object: its schedule is evaluated once
-    ref = np.stack([refs[id(sc)] if id(sc) in refs else refs.setdefault(id(sc), sc.reference(t))
-                    for sc in scenarios], axis=1)  # (n, B, 4)
+    if all(sc is scenario for sc in scenarios):  # one scenario object for the whole batch: one schedule
+        ref = np.ascontiguousarray(np.broadcast_to(scenario.reference(t)[:, None, :], (n, B, 4)))
+    else:
+        refs = {}  # a batch often repeats one scenario object: its schedule is evaluated once
+        ref = np.stack([refs[id(sc)] if id(sc) in refs else refs.setdefault(id(sc), sc.reference(t))
+                        for sc in scenarios], axis=1)  # (n, B, 4)
     noise = noise_by_run(seed_list, n, sen.noise_std)
     if sen.offset_max or sen.span_max or sen.drift_max:
         offset0, span, drift = sensor_errors(seed_list, sen)
     else:
         offset0 = span = drift = np.zeros((B, 4))
+    if warm is not None:
+        warm.join()
+    checks = check_run(plants, scenarios, n_substeps=n_substeps)
     p0 = np.stack([sc.p0 for sc in scenarios])
     feedback = getattr(getattr(controller, "capabilities", None), "feedback", True)
-    x, u0 = steady_state(initial_pressures(p0, offset0, span) if feedback else p0, prepare(heads))
+    prm = prepare(heads)
+    x, u0 = steady_state(initial_pressures(p0, offset0, span) if feedback else p0, prm)
     ev = EventSchedule.build([sc.events for sc in scenarios], t, scenario.dt)
     u0_da = saturate_command(u0, act)
     eng = make_engine(EngineSetup(heads=heads, act=act, sen=sen, x0=x, u0=u0_da, noise=noise, offset0=offset0,
                                   span=span, drift=drift, t=t, dt=scenario.dt, n_substeps=n_substeps, delay=delay,
-                                  ev=ev, record_states=record_states), engine)
+                                  ev=ev, record_states=record_states, prm=prm), engine)
     buf = eng.buf
     y_rec, u_rec = buf.y, buf.u
     step_time = np.empty(n)

@@ -49,6 +49,7 @@ from mimo_cmp.evaluation.baselines import (
     scenario,
     solve_ivp_integrator,
 )
+from mimo_cmp.evaluation.realtime import reference_us
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.sim.engine import THREADS_ENV
 from mimo_cmp.sim.simulator import simulate
@@ -118,6 +119,7 @@ def run(ctx, args) -> None:
     plants = perturbed_plants(plant, n_batch, ctx.seed)
     seeds = [ctx.seed + i for i in range(n_batch)]
     load_start = load_average()
+    ref_start = reference_us()  # the machine's speed now (a fixed workload: evaluation.realtime.reference_us)
 
     def timed(fn, k):
         best, best_cpu, out = np.inf, np.inf, None
@@ -167,6 +169,7 @@ def run(ctx, args) -> None:
         lambda: per_sample_loop(plant, controller, sc_ctl, ctx.seed, control_integrator(plant.head)), 1)
     t_ctl = t_ctl_h * DURATION_S / h_ctl
     load_end = load_average()
+    ref_end = reference_us()
 
     # accuracy: same noise seed, same closed loop, different integrators
     n_ivp, n_ctl = p_ivp.shape[0], p_ctl.shape[0]
@@ -245,6 +248,8 @@ def run(ctx, args) -> None:
         *([] if t_batch1 is None else [
             (f"batch of {n_batch} runs on one thread, wall time, s", t_batch1, "(reported)", None)]),
         ("open-loop error against DOP853 1e-12, kPa", dp_sim_ref, "<= 0.005", bool(dp_sim_ref <= 0.005)),
+        ("reference workload (the machine's speed) at start / end, us", ref_start, f"end {ref_end:.0f} us "
+         "(evaluation.realtime.reference_us; about 145 us on this machine at its quickest)", None),
         ("load average (1 min) at start / end, on this many processors",
          float("nan") if load_start is None else load_start,
          f"end {load_end if load_end is None else round(load_end, 2)}, {os.cpu_count()} processors", None),
@@ -276,6 +281,7 @@ def run(ctx, args) -> None:
         ratio_python_control_to_simulate=ratio_ctl,
         valve_commands_differ={"first_t_s": first_split, "samples": int(differ.sum()), "of": n_ivp},
         load_average_1min={"start": load_start, "end": load_end}, cpu_count=os.cpu_count(),
+        reference_workload_us={"start": ref_start, "end": ref_end},
         reference_solver=REFERENCE_SOLVER,
         max_abs_dp_kpa={"simulate_vs_solve_ivp_open_loop_replay": dp_replay,
                         "simulate_vs_reference_open_loop_replay": dp_sim_ref,
