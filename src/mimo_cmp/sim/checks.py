@@ -26,6 +26,7 @@ simulator flags every reading at the rail (``SimResult.flags["sensor_saturated"]
 from __future__ import annotations
 
 import math
+import threading
 import warnings
 
 import numpy as np
@@ -63,6 +64,7 @@ def _head_keys(heads):
 
 
 _RATES: dict = {}
+_RATES_LOCK = threading.Lock()
 _RATES_MAX = 4096
 
 
@@ -113,26 +115,36 @@ def fastest_rates(heads, points) -> np.ndarray:
     -------
     (B,) ndarray, 1/s
     """
-    keys, todo, distinct = [], {}, {}
-    for h, hk, pts in zip(heads, _head_keys(heads), points):
+    keys, distinct = [], {}
+    for hk, pts in zip(_head_keys(heads), points):
         pts = np.atleast_2d(np.asarray(pts, dtype=float))
         pk = (pts.shape, pts.tobytes())  # a batch shares a few point sets: each is made unique once
         if pk not in distinct:
             distinct[pk] = [(p, p.tobytes()) for p in np.unique(np.round(pts, 6), axis=0)]
-        row = []
-        for p, pb in distinct[pk]:
-            key = (hk, pb)
-            row.append(key)
-            if key not in _RATES and key not in todo:
-                todo[key] = (h, p)
-        keys.append(row)
+        keys.append([(hk, pb, p) for p, pb in distinct[pk]])
+    # the cache is shared by threads (a batch's check runs beside the noise; the comparison's Monte
+    # Carlo beside the controllers): what is read of it is copied under the lock, and computed outside
+    known = {}
+    with _RATES_LOCK:
+        for row in keys:
+            for hk, pb, _ in row:
+                if (hk, pb) in _RATES:
+                    known[(hk, pb)] = _RATES[(hk, pb)]
+    todo = {}
+    for h, row in zip(heads, keys):
+        for hk, pb, p in row:
+            if (hk, pb) not in known and (hk, pb) not in todo:
+                todo[(hk, pb)] = (h, p)
     if todo:
-        if len(_RATES) + len(todo) > _RATES_MAX:
-            _RATES.clear()
         items = list(todo.items())
         vals = _rates([hp[0] for _, hp in items], np.array([hp[1] for _, hp in items]))
-        _RATES.update({k: float(v) for (k, _), v in zip(items, vals)})
-    return np.array([max(_RATES[k] for k in row) for row in keys])
+        new = {k: float(v) for (k, _), v in zip(items, vals)}
+        known.update(new)
+        with _RATES_LOCK:
+            if len(_RATES) + len(new) > _RATES_MAX:
+                _RATES.clear()
+            _RATES.update(new)
+    return np.array([max(known[(hk, pb)] for hk, pb, _ in row) for row in keys])
 
 
 def _run_points(scenarios):

@@ -297,7 +297,7 @@ typedef struct {
   long long B, n, n_sub, delay;
   double h, dt;
   double *x, *u_rec, *uv_rec, *p_rec, *y_rec, *x_rec, *u_eff, *u_h;
-  const double *u0, *theta, *actp, *senp, *noise, *nscale, *off0, *span, *drift, *evoff, *t;
+  const double *u0, *actp, *senp, *noise, *nscale, *off0, *span, *drift, *evoff, *t;
   const unsigned char *stick;
   const double *vscale, *fscale, *leakd, *pad;
   long long bad_member;
@@ -457,7 +457,7 @@ class _Ctx(ctypes.Structure):
     _fields_ = ([(n, ctypes.c_longlong) for n in ("B", "n", "n_sub", "delay")]
                 + [(n, ctypes.c_double) for n in ("h", "dt")]
                 + [(n, _DP) for n in ("x", "u_rec", "uv_rec", "p_rec", "y_rec", "x_rec", "u_eff", "u_h")]
-                + [(n, _DP) for n in ("u0", "theta", "actp", "senp", "noise", "nscale", "off0", "span", "drift",
+                + [(n, _DP) for n in ("u0", "actp", "senp", "noise", "nscale", "off0", "span", "drift",
                                       "evoff", "t")]
                 + [("stick", ctypes.POINTER(ctypes.c_ubyte))]
                 + [(n, _DP) for n in ("vscale", "fscale", "leakd", "pad")]
@@ -628,11 +628,11 @@ class CompiledEngine:
         self._u_eff = np.array(s.u0, dtype=float, order="C", copy=True)
         self._u_h = self._u_eff.copy()
         self._u0 = _c(s.u0)
-        self._theta = param_matrix(s.heads, s.prm)
+        theta = param_matrix(s.heads, s.prm)
         # by lane group (groups, N_PARAMS, LANES), the last group filled up with the last head
         L = codegen.LANES
         G = -(-B // L)
-        padded = self._theta[np.minimum(np.arange(G * L), B - 1)]
+        padded = theta[np.minimum(np.arange(G * L), B - 1)]
         self._theta_soa = np.ascontiguousarray(padded.reshape(G, L, N_PARAMS).transpose(0, 2, 1))
         self._actp = np.array(_act_params(s.act), dtype=float)
         self._senp = np.array(_sen_params(s.sen), dtype=float)
@@ -647,7 +647,7 @@ class CompiledEngine:
         self.ctx = _Ctx(B=B, n=s.t.size, n_sub=s.n_substeps, delay=s.delay, h=s.dt / s.n_substeps, dt=s.dt,
                         x=_ptr(self._x), u_rec=_ptr(b.u), uv_rec=_ptr(b.uv), p_rec=_ptr(b.p), y_rec=_ptr(b.y),
                         x_rec=_ptr(b.x), u_eff=_ptr(self._u_eff), u_h=_ptr(self._u_h), u0=_ptr(self._u0),
-                        theta=_ptr(self._theta), actp=_ptr(self._actp), senp=_ptr(self._senp),
+                        actp=_ptr(self._actp), senp=_ptr(self._senp),
                         noise=_ptr(self._noise), nscale=_ptr(self._nscale), off0=_ptr(self._off0),
                         span=_ptr(self._span), drift=_ptr(self._drift), evoff=_ptr(self._evoff), t=_ptr(self._t),
                         stick=_ptr(self._stick, ctypes.c_ubyte), vscale=_ptr(self._vscale),
