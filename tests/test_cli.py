@@ -190,7 +190,13 @@ def test_benchmark_quick(tmp_path):
     out_dir = tmp_path / "benchmark"
     table = pd.read_csv(out_dir / "benchmark.csv")
     assert list(table.columns) == ["case", "wall_time_s", "ratio_to_simulate", "runs", "cpu_time_s", "notes"]
-    assert len(table) == 7  # one run compiled and NumPy, the batch, two baselines, their extrapolations
+    # one run compiled, with the PI inside the engine and on NumPy, the batch (50 runs: the PI called from
+    # Python), two baselines, their extrapolations
+    from mimo_cmp.sim.engine import engine_mode
+
+    compiled = engine_mode() == "compiled"  # without a compiler: no row of the PI inside the engine
+    assert len(table) == 7 + compiled
+    assert table["case"].str.contains("the PI inside the engine").sum() == compiled
     for col in ("wall_time_s", "ratio_to_simulate"):
         assert all(math.isfinite(v) and v > 0 for v in table[col])
     assert set(table["runs"]) == {1, 50}

@@ -16,6 +16,7 @@ from mimo_cmp.controllers.pi import IntegralSeparationPI
 from mimo_cmp.evaluation.baselines import perturbed_plants
 from mimo_cmp.sim import Scenario, simulate
 from mimo_cmp.sim.engine import engine_mode
+from mimo_cmp.units import psi_to_kpa
 from mimo_cmp.sim.events import (
     Leak,
     NoiseBurst,
@@ -189,3 +190,118 @@ def test_the_engine_records_its_lanes_and_functions(default_plant, step):
     e = simulate(default_plant, IntegralSeparationPI.paper_table2(), step, engine="compiled").meta["engine"]
     assert e["lanes"] == LANES and e["threads"] == 1
     assert e["tanh"] in ("libm", "libmvec-sse", "libmvec-avx2", "libmvec-avx512")
+
+
+# --- the paper's PI inside the engine's loop (simulate(fuse=...)) ---------------------------------
+
+PHYSICAL_EVENTS = tuple(e for e in ALL_EVENTS if not isinstance(e, SensorFreeze | SensorDropout))
+
+
+def _bits(a):
+    return np.ascontiguousarray(a).view(np.uint64)
+
+
+@pytest.mark.parametrize("delay", [0, 2], ids=["no-delay", "delay-2"])
+def test_the_pi_inside_the_engine_gives_the_bits_of_its_python_step(default_plant, step, delay):
+    """Every field, the integrators and the last step's flags, bit for bit (signed zeros included).
+
+    11 runs (a part-filled lane group), per-run gains, a zone that vents (set point 0 after 0.8 s),
+    every physical event, with and without a computation delay.
+    """
+    from mimo_cmp.codegen import LANES
+
+    B = LANES + 3
+    set_psi = np.array([[1.0, 3.5, 0.5, 0.0], [1.0, 0.0, 2.0, 1.5]])
+    sc = Scenario(2.0, [0.0, 0.8], psi_to_kpa(set_psi), p0=step.p0, seed=7, events=PHYSICAL_EVENTS)
+    plants = perturbed_plants(default_plant, B, 3)
+    rng = np.random.default_rng(1)
+    kp = IntegralSeparationPI.paper_table2().kp * rng.uniform(0.7, 1.3, (B, 4))
+    ki = IntegralSeparationPI.paper_table2().ki * rng.uniform(0.7, 1.3, (B, 4))
+    out = {}
+    for fuse in ("off", "on"):
+        ctrl = IntegralSeparationPI.paper_table2().with_gains(kp, ki)
+        res = simulate(plants, ctrl, sc, seeds=list(range(B)), delay=delay, fuse=fuse, record_states=True)
+        out[fuse] = res, ctrl._integ.copy(), ctrl.info
+    (a, ia, fa), (b, ib, fb) = out["off"], out["on"]
+    assert a.meta["engine"]["controller_in_engine"] is False and b.meta["engine"]["controller_in_engine"] is True
+    for f in (*FIELDS, "x"):
+        np.testing.assert_array_equal(_bits(getattr(a, f)), _bits(getattr(b, f)), err_msg=f)
+    np.testing.assert_array_equal(_bits(ia), _bits(ib))
+    np.testing.assert_array_equal(fa.saturated, fb.saturated)
+    np.testing.assert_array_equal(fa.integrating, fb.integrating)
+    assert fb.integrating.any() and not fb.integrating.all()  # the flags say something here
+    assert np.isnan(b.step_time).all() and np.isfinite(a.step_time).all()
+    from mimo_cmp.metrics import compute_time
+
+    assert compute_time(a)["median"] > 0
+    with pytest.raises(ValueError, match="fuse='off'"):
+        compute_time(b)
+    assert list(a.status) == list(b.status)
+
+
+def test_when_the_controller_runs_inside_the_engine(default_plant, step):
+    from mimo_cmp.controllers.decoupling import PrecompensatedPI
+    from mimo_cmp.sim.simulator import FUSE_MIN
+
+    pi = IntegralSeparationPI.paper_table2()
+    fused = lambda res: res.meta["engine"]["controller_in_engine"]  # noqa: E731
+    small = perturbed_plants(default_plant, 3, 0)
+    assert not fused(simulate(small, pi, step, seeds=[0, 1, 2]))                   # auto: fewer than FUSE_MIN runs
+    assert fused(simulate(small, pi, step, seeds=[0, 1, 2], fuse="on"))
+    assert not fused(simulate(small, pi, step, seeds=[0, 1, 2], fuse="on", engine="numpy"))
+    frozen = Scenario(step.duration, step.times, step.setpoints, p0=step.p0, seed=7,
+                      events=(SensorFreeze(chamber=3, t_start=1.0, t_end=1.2),))
+    assert not fused(simulate(small, pi, frozen, seeds=[0, 1, 2], fuse="on"))      # edited in Python
+    big = perturbed_plants(default_plant, FUSE_MIN, 0)
+    short = Scenario(0.2, step.times[:1], step.setpoints[:1], p0=step.p0, seed=7)
+    assert fused(simulate(big, pi, short, seeds=list(range(FUSE_MIN))))
+    assert not fused(simulate(big, pi, short, seeds=list(range(FUSE_MIN)), fuse="off"))
+    # a subclass with its own step is called from Python
+    assert PrecompensatedPI.engine_kernel is IntegralSeparationPI.engine_kernel
+    assert PrecompensatedPI().engine_kernel(np.zeros((5, 2, 4))) is None
+    # gains of another batch size: the ordinary step raises its own error
+    assert pi.with_gains(np.ones((3, 4)), np.ones((3, 4))).engine_kernel(np.zeros((5, 2, 4))) is None
+    with pytest.raises(ValueError, match="fuse"):
+        simulate(default_plant, pi, step, fuse="yes")
+
+
+@pytest.mark.parametrize("B", [3, 27], ids=["one-group", "noise-in-parts"])
+def test_a_nan_inside_the_engine_loop_stops_it_where_it_arises(default_plant, step, B):
+    """A NaN set point reaches the valves as a NaN command (NumPy's maximum keeps it, so does the C): refused.
+
+    With 27 runs (4 lane groups) the noise is drawn in parts while the engine runs in a thread: the
+    failure of a group in that thread is raised after the last part.
+    """
+    class NanFrom(IntegralSeparationPI):
+        def engine_kernel(self, ref):
+            k = super().engine_kernel(ref)
+            k.ref[40:, B - 2, 2] = np.nan
+            return k
+
+    plants = perturbed_plants(default_plant, B, 0)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        simulate(plants, NanFrom.paper_table2(), step, seeds=list(range(B)), fuse="on")
+
+
+def test_the_noise_drawn_in_parts_is_the_noise_drawn_at_once():
+    from mimo_cmp.sim.simulator import _draw_noise, _noise_chunks, noise_by_run
+
+    for B in (1, 7, 8, 9, 27, 1000):
+        chunks = _noise_chunks(B)
+        assert chunks[0][0] == 0 and chunks[-1][1] == B and all(a[1] == b[0] for a, b in zip(chunks, chunks[1:]))
+        assert all(lo % 8 == 0 for lo, _ in chunks) and len(chunks) <= 4
+    seeds = list(range(5, 32))
+    out = np.empty((27, 50, 4))
+    for lo, hi in reversed(_noise_chunks(27)):
+        _draw_noise(out, seeds, lo, hi, 0.3)
+    np.testing.assert_array_equal(out, noise_by_run(seeds, 50, 0.3))
+
+
+def test_progress_is_reported_as_the_python_loop_reports_it(default_plant, step):
+    calls = {}
+    for fuse in ("off", "on"):
+        seen = []
+        simulate(perturbed_plants(default_plant, 2, 0), IntegralSeparationPI.paper_table2(), step, seeds=[0, 1],
+                 fuse=fuse, progress=lambda k, n, seen=seen: seen.append((k, n)))
+        calls[fuse] = seen
+    assert calls["on"] == calls["off"] == [(k, step.n_steps) for k in range(0, step.n_steps, 100)]

@@ -278,6 +278,9 @@ def compute_time(res):
     _check_result(res)
     if res.step_time is None:
         raise ValueError("the result holds no step times")
+    if np.isnan(res.step_time).all():
+        raise ValueError("the controller ran inside the compiled engine (simulate(fuse=...)), which times no "
+                         "step: simulate with fuse='off' to measure its compute time")
     return {"median": float(np.median(res.step_time)), "max": float(np.max(res.step_time)),
             "p99": float(np.percentile(res.step_time, 99))}
 

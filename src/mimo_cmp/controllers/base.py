@@ -183,6 +183,22 @@ class Controller(abc.ABC):
         """Record of the last step (``None`` before the first step)."""
         return self._info
 
+    def engine_kernel(self, ref):
+        """This controller's step in a form the compiled engine runs inside its own loop, or ``None``.
+
+        A controller that returns a kernel (the paper's PI:
+        :meth:`~mimo_cmp.controllers.pi.IntegralSeparationPI.engine_kernel`) is stepped by
+        :func:`~mimo_cmp.sim.simulator.simulate` in C for large batches, with the same numbers as
+        :meth:`step`; the kernel's ``finish()`` leaves the controller's state as :meth:`step` would.
+        The default is ``None``: :meth:`step` is called every sample.
+
+        Parameters
+        ----------
+        ref : (n, B, 4) ndarray, kPa
+            Set pressures of every sample and run.
+        """
+        return None
+
     @classmethod
     def hyperparameter_names(cls) -> tuple:
         """Names of the constructor's keyword arguments, following ``**kw`` up the class hierarchy."""

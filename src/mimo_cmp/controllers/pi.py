@@ -64,6 +64,49 @@ class PIStepInfo(StepInfo):
     integrating: np.ndarray | None = None
 
 
+@dataclass
+class PIKernel:
+    """The PI's state and constants for a run of the compiled engine's loop (:meth:`IntegralSeparationPI.engine_kernel`).
+
+    Attributes
+    ----------
+    controller : IntegralSeparationPI
+        The controller whose state this is (:meth:`finish` gives it back).
+    ref : (n, B, 4) ndarray, kPa
+        Set pressures of every sample and run (C-contiguous).
+    integ : (B, 4) ndarray, kPa of demand
+        Integrators, updated in place by the engine.
+    kp, kpki : (B, 4) ndarray
+        ``Kp`` (dimensionless) and ``Kp Ki dt`` of every run and chamber.
+    sep, band_abs, vg, u_min, u_max, lo, hi : float
+        ``separation``, the smallest band (kPa), ``valve_gain`` (kPa/V), the command limits (V)
+        and the demand limits ``u_min vg``, ``u_max vg`` (kPa).
+    sat, on : (B, 4) uint8 ndarray
+        The last step's saturated and integrating loops (written by the engine).
+    """
+
+    controller: object
+    ref: np.ndarray
+    integ: np.ndarray
+    kp: np.ndarray
+    kpki: np.ndarray
+    sep: float
+    band_abs: float
+    vg: float
+    u_min: float
+    u_max: float
+    lo: float
+    hi: float
+    sat: np.ndarray
+    on: np.ndarray
+
+    def finish(self) -> None:
+        """Leave the controller as its own :meth:`~IntegralSeparationPI.step` would have after the last sample."""
+        c = self.controller
+        c._integ = self.integ.copy()
+        c._info = PIStepInfo(saturated=self.sat.astype(bool), integrating=self.on.astype(bool))
+
+
 def _gains(name, v):
     return validation.per_element(name, v, 4, lo=0.0)
 
@@ -297,6 +340,50 @@ class IntegralSeparationPI(Controller):
         self._integ = np.where(integrate, integrated, frozen)
         self._info = PIStepInfo(saturated=saturated, integrating=integrate)
         return u
+
+    def engine_kernel(self, ref):
+        """This controller's step as the compiled engine runs it inside its loop, or ``None``.
+
+        The engine's C (:func:`mimo_cmp.sim.engine.CompiledEngine.run_kernel`) does what :meth:`step`
+        does, operation for operation, for every run of a batch without returning to Python between
+        samples: the same commands and integrators to the bit (``tests/test_engine.py`` asserts it).
+
+        Parameters
+        ----------
+        ref : (n, B, 4) array_like, kPa
+            Set pressures of the whole run (finite: the simulator checks them).
+
+        Returns
+        -------
+        PIKernel or None
+            ``None`` where the engine cannot run this controller: a subclass with its own
+            :meth:`step` (the precompensated PIs), or gains of a batch of another size (then the
+            ordinary step raises its error).
+        """
+        if type(self).step is not IntegralSeparationPI.step or type(self)._set_point_terms is not \
+                IntegralSeparationPI._set_point_terms:
+            return None
+        ref = np.ascontiguousarray(ref, dtype=float)
+        if ref.ndim != 3 or ref.shape[2] != 4:
+            return None
+        shape = ref.shape[1:]
+        try:
+            kp, kpki = (np.ascontiguousarray(np.broadcast_to(g, shape), dtype=float) for g in (self.kp, self._kpki_dt))
+        except ValueError:
+            return None
+        integ = self._integ
+        if integ is None:
+            integ = (np.zeros(shape) if self._u0 is None else np.broadcast_to(self._u0 * self.valve_gain, shape))
+        try:
+            integ = np.array(np.broadcast_to(np.asarray(integ, dtype=float).reshape(-1, 4) if type(integ) is list
+                                             else integ, shape), dtype=float, order="C")
+        except ValueError:
+            return None
+        return PIKernel(controller=self, ref=ref, integ=integ, kp=kp, kpki=kpki, sep=float(self.separation),
+                        band_abs=float(psi_to_kpa(self.separation_abs)), vg=float(self.valve_gain),
+                        u_min=float(self.u_min), u_max=float(self.u_max), lo=self.u_min * self.valve_gain,
+                        hi=self.u_max * self.valve_gain, sat=np.zeros(shape, dtype=np.uint8),
+                        on=np.zeros(shape, dtype=np.uint8))
 
     def _set_point_terms(self, r):
         """What the vectorised :meth:`step` needs of ``r`` and the gains, kept while they stay the same.

@@ -34,7 +34,8 @@ import numpy as np
 from mimo_cmp.plants.head import NX, dynamics, prepare, steady_state
 from mimo_cmp.units import kpa_to_psi, psi_to_kpa
 
-__all__ = ["RK4_Z_MAX", "SensorRangeWarning", "check_run", "fastest_rate", "reach_kpa", "min_substeps"]
+__all__ = ["RK4_Z_MAX", "SensorRangeWarning", "check_run", "clear_rate_cache", "fastest_rate", "reach_kpa",
+           "min_substeps"]
 
 #: Largest ``h |lambda|`` accepted: RK4 is stable up to 2.785 on the negative real axis, and damps a
 #: mode at ``h |lambda| = 2`` by 1/3 per step instead of the exact 1/7.4; beyond, the fast modes of the
@@ -66,6 +67,12 @@ def _head_keys(heads):
 _RATES: dict = {}
 _RATES_LOCK = threading.Lock()
 _RATES_MAX = 4096
+
+
+def clear_rate_cache() -> None:
+    """Forget the cached rates of :func:`fastest_rates` (the benchmark times every batch on new heads)."""
+    with _RATES_LOCK:
+        _RATES.clear()
 
 
 def _rates(heads, pts):

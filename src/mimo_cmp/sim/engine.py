@@ -23,6 +23,14 @@ next sample. An engine does exactly that, in one call per sample:
 * :class:`NumpyEngine` evaluates the same functions with NumPy on the whole batch. It is the
   fallback where no compiler is found or compiling fails, and with ``MIMO_CMP_NO_COMPILE=1``.
 
+The compiled engine can also run a controller inside its loop (:meth:`CompiledEngine.run_kernel`),
+so that a batch never returns to Python between samples: each lane group then goes through all
+its samples on one thread, without a barrier per sample. The only such controller is the paper's
+PI (:meth:`mimo_cmp.controllers.pi.IntegralSeparationPI.engine_kernel`); its step is written in C
+here by hand (``pi_step``), the same operations in the same order as its NumPy step, and a test
+holds the two to the bit (``tests/test_engine.py``). :func:`~mimo_cmp.sim.simulator.simulate`
+uses it for batches of :data:`~mimo_cmp.sim.simulator.FUSE_MIN` runs or more (``fuse=``).
+
 :func:`make_engine` chooses; the engine's :meth:`describe` (mode, compiler, library, reason) goes
 into ``SimResult.meta["engine"]`` (with the lanes, the ``tanh`` used, the threads and why) and into
 the manifests of the studies that time it.
@@ -368,6 +376,72 @@ long long mimo_read(mimo_ctx* c, long long k) {
   return count;
 }
 
+/* the valves, the head over sample k and the reading at k + 1 of the members of group g (their commands
+   finite); returns 1 if a member's state became non-finite (its reading is then not taken) */
+static int advance_group(mimo_ctx* c, long long k, long long g, long long* count) {
+  long long B = c->B;
+  double UC[4 * MV_L], UE[4 * MV_L], UH[4 * MV_L], AP[5 * MV_L], UE2[4 * MV_L], UH2[4 * MV_L];
+  double X[@NX@ * MV_L], XN[@NX@ * MV_L], U[4 * MV_L], VS[4 * MV_L], FS[4 * MV_L], LK[4 * MV_L];
+  double P1[4 * MV_L], P2[4 * MV_L], P4[4 * MV_L], R[4 * MV_L], V0[4 * MV_L], H[MV_L];
+  double h = c->h, h2 = 0.5 * h;
+  /* the valves: D/A converter, resolution, hysteresis */
+  for (int l = 0; l < MV_L; ++l) {
+    long long b = member(g, l, B);
+    const double *u = (k >= c->delay) ? c->u_rec + ((k - c->delay) * B + b) * 4 : c->u0 + b * 4;
+    for (int i = 0; i < 4; ++i) {
+      UC[i * MV_L + l] = u[i]; UE[i * MV_L + l] = c->u_eff[b * 4 + i]; UH[i * MV_L + l] = c->u_h[b * 4 + i];
+    }
+    for (int i = 0; i < 5; ++i) AP[i * MV_L + l] = c->actp[i];
+  }
+  {
+    const double *in[4] = {UC, UE, UH, AP};
+    double *out[2] = {UE2, UH2};
+    mimo_act_lanes(in, out);
+  }
+  for (int l = 0; l < MV_L; ++l) {
+    long long b = member(g, l, B), e = (k * B + b) * 4;
+    int real = g * MV_L + l < B;
+    for (int i = 0; i < 4; ++i) {
+      int j = i * MV_L + l;
+      double uv = UH2[j];
+      /* a stuck valve keeps what it acted on during the previous sample */
+      if (c->stick && c->stick[e + i]) uv = (k > 0) ? c->uv_rec[e - B * 4 + i] : c->u0[b * 4 + i];
+      U[j] = uv;
+      if (real) { c->u_eff[b * 4 + i] = UE2[j]; c->u_h[b * 4 + i] = UH2[j]; c->uv_rec[e + i] = uv; }
+      VS[j] = c->vscale ? c->vscale[e + i] : 1.0;
+      FS[j] = c->fscale ? c->fscale[e + i] : 1.0;
+      LK[j] = c->leakd ? c->leakd[e + i] : 0.0;
+      V0[j] = c->pad ? c->pad[e + i] : 0.0;
+      R[j] = c->pad ? (c->pad[e + B * 4 + i] - c->pad[e + i]) / c->dt : 0.0;
+    }
+    for (int i = 0; i < @NX@; ++i) X[i * MV_L + l] = c->x[b * @NX@ + i];
+    H[l] = h;
+  }
+  /* the head over the sample: n_sub RK4 steps with the events held */
+  const double *in[11] = {X, U, c->theta_soa + g * @NP@ * MV_L, VS, FS, LK, P1, P2, P4, R, H};
+  double *out[1] = {XN};
+  for (long long s = 0; s < c->n_sub; ++s) {
+    for (int j = 0; j < 4 * MV_L; ++j) {
+      P1[j] = V0[j] + (s * h) * R[j];
+      P2[j] = V0[j] + (s * h + h2) * R[j];
+      P4[j] = V0[j] + (s * h + h) * R[j];
+    }
+    mimo_rk4_lanes(in, out);
+    memcpy(X, XN, sizeof X);
+  }
+  int bad_g = 0;
+  for (int l = 0; l < MV_L && g * MV_L + l < B; ++l) {
+    double *xb = c->x + (g * MV_L + l) * @NX@;
+    for (int i = 0; i < @NX@; ++i) {
+      xb[i] = X[i * MV_L + l];
+      if (!isfinite(xb[i])) bad_g = 1;
+    }
+  }
+  /* the reading at k + 1 */
+  if (!bad_g) *count += read_group(c, k + 1, g);
+  return bad_g;
+}
+
 /* command of sample k to the valves, the head over the sample, the reading at k + 1;
    returns the readings at the upper rail, -2 for a non-finite command, -1 for a non-finite state */
 long long mimo_advance(mimo_ctx* c, long long k) {
@@ -379,73 +453,84 @@ long long mimo_advance(mimo_ctx* c, long long k) {
   }
   #pragma omp parallel for schedule(dynamic, 4) if (B >= PAR_MIN) num_threads(c->threads) reduction(|:bad) \
     reduction(+:count)
-  for (long long g = 0; g < G; ++g) {
-    double UC[4 * MV_L], UE[4 * MV_L], UH[4 * MV_L], AP[5 * MV_L], UE2[4 * MV_L], UH2[4 * MV_L];
-    double X[@NX@ * MV_L], XN[@NX@ * MV_L], U[4 * MV_L], VS[4 * MV_L], FS[4 * MV_L], LK[4 * MV_L];
-    double P1[4 * MV_L], P2[4 * MV_L], P4[4 * MV_L], R[4 * MV_L], V0[4 * MV_L], H[MV_L];
-    double h = c->h, h2 = 0.5 * h;
-    /* the valves: D/A converter, resolution, hysteresis */
-    for (int l = 0; l < MV_L; ++l) {
-      long long b = member(g, l, B);
-      const double *u = (k >= c->delay) ? c->u_rec + ((k - c->delay) * B + b) * 4 : c->u0 + b * 4;
-      for (int i = 0; i < 4; ++i) {
-        UC[i * MV_L + l] = u[i]; UE[i * MV_L + l] = c->u_eff[b * 4 + i]; UH[i * MV_L + l] = c->u_h[b * 4 + i];
-      }
-      for (int i = 0; i < 5; ++i) AP[i * MV_L + l] = c->actp[i];
-    }
-    {
-      const double *in[4] = {UC, UE, UH, AP};
-      double *out[2] = {UE2, UH2};
-      mimo_act_lanes(in, out);
-    }
-    for (int l = 0; l < MV_L; ++l) {
-      long long b = member(g, l, B), e = (k * B + b) * 4;
-      int real = g * MV_L + l < B;
-      for (int i = 0; i < 4; ++i) {
-        int j = i * MV_L + l;
-        double uv = UH2[j];
-        /* a stuck valve keeps what it acted on during the previous sample */
-        if (c->stick && c->stick[e + i]) uv = (k > 0) ? c->uv_rec[e - B * 4 + i] : c->u0[b * 4 + i];
-        U[j] = uv;
-        if (real) { c->u_eff[b * 4 + i] = UE2[j]; c->u_h[b * 4 + i] = UH2[j]; c->uv_rec[e + i] = uv; }
-        VS[j] = c->vscale ? c->vscale[e + i] : 1.0;
-        FS[j] = c->fscale ? c->fscale[e + i] : 1.0;
-        LK[j] = c->leakd ? c->leakd[e + i] : 0.0;
-        V0[j] = c->pad ? c->pad[e + i] : 0.0;
-        R[j] = c->pad ? (c->pad[e + B * 4 + i] - c->pad[e + i]) / c->dt : 0.0;
-      }
-      for (int i = 0; i < @NX@; ++i) X[i * MV_L + l] = c->x[b * @NX@ + i];
-      H[l] = h;
-    }
-    /* the head over the sample: n_sub RK4 steps with the events held */
-    const double *in[11] = {X, U, c->theta_soa + g * @NP@ * MV_L, VS, FS, LK, P1, P2, P4, R, H};
-    double *out[1] = {XN};
-    for (long long s = 0; s < c->n_sub; ++s) {
-      for (int j = 0; j < 4 * MV_L; ++j) {
-        P1[j] = V0[j] + (s * h) * R[j];
-        P2[j] = V0[j] + (s * h + h2) * R[j];
-        P4[j] = V0[j] + (s * h + h) * R[j];
-      }
-      mimo_rk4_lanes(in, out);
-      memcpy(X, XN, sizeof X);
-    }
-    int bad_g = 0;
-    for (int l = 0; l < MV_L && g * MV_L + l < B; ++l) {
-      double *xb = c->x + (g * MV_L + l) * @NX@;
-      for (int i = 0; i < @NX@; ++i) {
-        xb[i] = X[i * MV_L + l];
-        if (!isfinite(xb[i])) bad_g = 1;
-      }
-    }
-    bad |= bad_g;
-    /* the reading at k + 1 */
-    if (!bad_g) count += read_group(c, k + 1, g);
-  }
+  for (long long g = 0; g < G; ++g) bad |= advance_group(c, k, g, &count);
   if (bad) {
     for (long long b = 0; b < B; ++b)
       for (int i = 0; i < @NX@; ++i) if (!isfinite(c->x[b * @NX@ + i])) { c->bad_member = b; return -1; }
   }
   return count;
+}
+
+/* The paper's integral-separation PI inside the engine's loop (mimo_cmp.controllers.pi, the same
+   operations in the same order as its NumPy step, so the same bits). Arrays (B, 4) unless said. */
+typedef struct {
+  const double *ref;              /* (n, B, 4) set pressures, kPa */
+  double *integ;                  /* integrators, kPa of demand (in: the start, out: the end) */
+  const double *kp, *kpki;        /* Kp and Kp Ki dt of every run and chamber */
+  double sep, band_abs, vg, u_min, u_max, lo, hi;
+  unsigned char *sat, *on;        /* out: the last step's saturated and integrating loops */
+  long long *bad;                 /* (groups, 3): first failure of a group (k, kind, member), k = -1 none */
+} mimo_pi;
+
+/* NumPy's maximum and minimum: a NaN in either argument is the result */
+static inline double np_max(double a, double b) { return (a >= b || a != a) ? a : b; }
+static inline double np_min(double a, double b) { return (a <= b || a != a) ? a : b; }
+
+static void pi_step(const mimo_pi* p, mimo_ctx* c, long long k, long long b) {
+  const double *y = c->y_rec + (k * c->B + b) * 4, *r = p->ref + (k * c->B + b) * 4;
+  double *u = c->u_rec + (k * c->B + b) * 4;
+  for (int i = 0; i < 4; ++i) {
+    long long j = b * 4 + i;
+    double kp = p->kp[j], ri = r[i], ii = p->integ[j];
+    double e = ri - y[i];
+    double demand = kp * e + ii;
+    double band = np_max(p->sep * fabs(ri) / (1.0 + kp), p->band_abs);  /* integral_band */
+    int near = fabs(e) <= band, at_hi = demand >= p->hi, at_lo = demand <= p->lo;
+    int integrate = near && !((at_hi && e > 0) || (at_lo && e < 0));
+    double v = np_min(np_max(demand / p->vg, p->u_min), p->u_max);
+    double frozen = ii;
+    if (!near) {  /* integral_hold_range */
+      double half = (1.0 + kp) * band / p->sep;
+      frozen = np_min(np_max(ii, ri - half), ri + half);
+    }
+    double w = np_min(np_max(ii + p->kpki[j] * e, p->lo), p->hi);
+    int sat = at_lo || at_hi;
+    if (ri <= 0.0) { integrate = 0; v = p->u_min; frozen = 0.0; sat = 0; }  /* a zone set to 0 vents */
+    u[i] = v;
+    p->integ[j] = integrate ? w : frozen;
+    p->sat[j] = (unsigned char)sat;
+    p->on[j] = (unsigned char)integrate;
+  }
+}
+
+/* samples k0 .. k1 - 1 of the closed loop with the PI, for the lane groups g0 .. g1 - 1: each group goes
+   through them on its own (one thread a group, no barrier between samples; from k0 = 0 it first takes its
+   reading at sample 0). A group stops at its first non-finite command (kind 2) or state (kind 1) and
+   records where in p->bad; returns the number of groups that stopped. */
+long long mimo_run_pi(mimo_ctx* c, mimo_pi* p, long long k0, long long k1, long long g0, long long g1) {
+  long long B = c->B, stopped = 0;
+  #pragma omp parallel for schedule(dynamic, 1) if (B >= PAR_MIN) num_threads(c->threads) reduction(+:stopped)
+  for (long long g = g0; g < g1; ++g) {
+    long long count = 0, *bad = p->bad + g * 3;
+    if (bad[0] >= 0) continue;
+    if (k0 == 0) count += read_group(c, 0, g);
+    for (long long k = k0; k < k1; ++k) {
+      int fail = 0;
+      for (int l = 0; l < MV_L && g * MV_L + l < B; ++l) pi_step(p, c, k, g * MV_L + l);
+      for (int l = 0; l < MV_L && g * MV_L + l < B && !fail; ++l) {
+        long long b = g * MV_L + l;
+        const double *u = (k >= c->delay) ? c->u_rec + ((k - c->delay) * B + b) * 4 : c->u0 + b * 4;
+        for (int i = 0; i < 4; ++i) if (!isfinite(u[i])) { bad[0] = k; bad[1] = 2; bad[2] = b; fail = 1; break; }
+      }
+      if (!fail && advance_group(c, k, g, &count)) {
+        for (int l = 0; l < MV_L && g * MV_L + l < B && !fail; ++l)
+          for (int i = 0; i < @NX@; ++i)
+            if (!isfinite(c->x[(g * MV_L + l) * @NX@ + i])) { bad[0] = k; bad[1] = 1; bad[2] = g * MV_L + l; fail = 1; break; }
+      }
+      if (fail) { stopped += 1; break; }
+    }
+  }
+  return stopped;
 }
 """
 
@@ -462,6 +547,13 @@ class _Ctx(ctypes.Structure):
                 + [("stick", ctypes.POINTER(ctypes.c_ubyte))]
                 + [(n, _DP) for n in ("vscale", "fscale", "leakd", "pad")]
                 + [("bad_member", ctypes.c_longlong), ("theta_soa", _DP), ("threads", ctypes.c_longlong)])
+
+
+class _PICtx(ctypes.Structure):
+    _fields_ = ([("ref", _DP), ("integ", _DP), ("kp", _DP), ("kpki", _DP)]
+                + [(n, ctypes.c_double) for n in ("sep", "band_abs", "vg", "u_min", "u_max", "lo", "hi")]
+                + [("sat", ctypes.POINTER(ctypes.c_ubyte)), ("on", ctypes.POINTER(ctypes.c_ubyte)),
+                   ("bad", ctypes.POINTER(ctypes.c_longlong))])
 
 
 @dataclass
@@ -571,6 +663,8 @@ def _cached_library(cc, disabled):
             fn = getattr(cdll, name)
             fn.argtypes = [ctypes.POINTER(_Ctx), ctypes.c_longlong]
             fn.restype = ctypes.c_longlong
+        cdll.mimo_run_pi.argtypes = [ctypes.POINTER(_Ctx), ctypes.POINTER(_PICtx), *(ctypes.c_longlong,) * 4]
+        cdll.mimo_run_pi.restype = ctypes.c_longlong
         cdll.mimo_openmp.restype = ctypes.c_int
         cdll.mv_tanh_kind.restype = ctypes.c_char_p
         tanh = cdll.mv_tanh_kind().decode()
@@ -671,6 +765,63 @@ class CompiledEngine:
 
     def read(self, k: int) -> int:
         return self._read(self._ref, k)
+
+    @property
+    def groups(self) -> int:
+        """Lane groups of the batch: runs ``8 g .. 8 g + 7`` form group ``g`` (:data:`~mimo_cmp.codegen.LANES`)."""
+        return -(-int(self.ctx.B) // codegen.LANES)
+
+    def run_kernel(self, kernel, k0: int, k1: int, groups=None) -> None:
+        """Samples ``k0 .. k1 - 1`` of the closed loop with a controller run inside the C loop.
+
+        Releases the GIL while it runs (ctypes), so a caller may draw the next groups' noise meanwhile.
+
+        Parameters
+        ----------
+        kernel : PIKernel
+            The controller's state and constants
+            (:meth:`~mimo_cmp.controllers.pi.IntegralSeparationPI.engine_kernel`); its integrators and
+            last-step flags are updated in place.
+        k0, k1 : int
+            The samples. From ``k0 = 0`` each group takes its reading at sample 0 first (do not call
+            :meth:`read`); later calls continue where the previous one for the same groups ended.
+        groups : (int, int), optional
+            Lane groups ``g0 .. g1 - 1`` only (default: all, :attr:`groups`); their runs' noise must be
+            drawn, the other runs' is not read.
+
+        Raises
+        ------
+        ValueError, FloatingPointError
+            As :meth:`advance`, at the first sample where a run's command or state is not finite (call
+            :meth:`raise_kernel_failure` after the last call when calls ran in threads).
+        """
+        pc = getattr(self, "_pi_ctx", None)
+        if pc is None or pc[0] is not kernel:
+            bad = np.full((self.groups, 3), -1, dtype=np.int64)
+            ctx = _PICtx(ref=_ptr(kernel.ref), integ=_ptr(kernel.integ), kp=_ptr(kernel.kp), kpki=_ptr(kernel.kpki),
+                         sep=kernel.sep, band_abs=kernel.band_abs, vg=kernel.vg, u_min=kernel.u_min,
+                         u_max=kernel.u_max, lo=kernel.lo, hi=kernel.hi, sat=_ptr(kernel.sat, ctypes.c_ubyte),
+                         on=_ptr(kernel.on, ctypes.c_ubyte), bad=_ptr(bad, ctypes.c_longlong))
+            pc = self._pi_ctx = (kernel, ctx, bad)
+        g0, g1 = (0, self.groups) if groups is None else groups
+        if not (0 <= g0 <= g1 <= self.groups):
+            raise ValueError(f"groups must lie in [0, {self.groups}], got {groups}")
+        if self.lib.cdll.mimo_run_pi(self._ref, ctypes.byref(pc[1]), k0, k1, g0, g1) and groups is None:
+            self.raise_kernel_failure()
+
+    def raise_kernel_failure(self) -> None:
+        """Raise what the Python loop would have raised for the earliest failure of :meth:`run_kernel`, if any."""
+        pc = getattr(self, "_pi_ctx", None)
+        if pc is None:
+            return
+        bad = pc[2]
+        failed = bad[bad[:, 0] >= 0]
+        if not failed.size:
+            return
+        k, kind, b = failed[np.lexsort((failed[:, 2], -failed[:, 1], failed[:, 0]))[0]]
+        if kind == 2:
+            raise ValueError("valve command contains NaN or inf")
+        raise FloatingPointError(f"plant state became non-finite at t = {self.s.t[k]:.3f} s (run {b} of the batch)")
 
     def advance(self, k: int) -> int:
         r = self._advance(self._ref, k)

@@ -59,6 +59,10 @@ __all__ = ["simulate", "rk4", "noise_matrix", "noise_by_run", "initial_pressures
 
 #: what ``simulate(engine=...)`` accepts
 ENGINES = ("auto", "compiled", "numpy")
+#: what ``simulate(fuse=...)`` accepts
+FUSE = ("auto", "on", "off")
+#: ``fuse="auto"`` runs a controller inside the compiled engine's loop for batches of at least this many runs
+FUSE_MIN = 64
 
 
 def _as_list(v, kind):
@@ -95,6 +99,61 @@ def _describe_all(scenarios):
 WARM_RATES_MIN = 64
 
 
+#: a batch whose controller runs inside the engine draws its noise in this many parts, each while the
+#: engine runs the part before (the first part before the engine starts)
+NOISE_CHUNKS = 4
+
+
+def _noise_chunks(B):
+    """``[(lo, hi), ...]``: runs ``lo .. hi - 1`` of each part, whole lane groups (:data:`~mimo_cmp.codegen.LANES`)."""
+    from mimo_cmp.codegen import LANES
+
+    G = -(-B // LANES)
+    edges = sorted({round(i * G / NOISE_CHUNKS) for i in range(NOISE_CHUNKS + 1)})
+    return [(LANES * g0, min(B, LANES * g1)) for g0, g1 in zip(edges[:-1], edges[1:])]
+
+
+def _draw_noise(out, seeds, lo, hi, std):
+    """Runs ``lo .. hi - 1`` of :func:`noise_by_run` into ``out`` (B, n, 4): the same numbers."""
+    n = out.shape[1]
+    for b in range(lo, hi):
+        np.random.default_rng(int(seeds[b])).standard_normal((n, 4), out=out[b])
+    out[lo:hi] *= std
+
+
+def _run_fused(eng, kernel, n, progress, draw, chunks):
+    """The whole closed loop in the compiled engine, with ``progress`` called as the Python loop calls it.
+
+    ``chunks`` are the parts of the batch whose noise ``draw(lo, hi)`` has still to draw after the first
+    (whole lane groups): each part is drawn here while the engine runs the part before, in a thread (the
+    engine's C releases the GIL), so the noise costs little more than its first part.
+    """
+    from mimo_cmp.codegen import LANES
+
+    if len(chunks) == 1:
+        if progress is None:
+            eng.run_kernel(kernel, 0, n)
+        else:
+            k0 = 0
+            for k in range(0, n, 100):
+                eng.run_kernel(kernel, k0, k + 1)
+                k0 = k + 1
+                progress(k, n)
+            eng.run_kernel(kernel, k0, n)
+    else:
+        for i, (lo, hi) in enumerate(chunks):
+            worker = threading.Thread(target=eng.run_kernel, args=(kernel, 0, n, (lo // LANES, -(-hi // LANES))),
+                                      name="mimo_cmp-engine", daemon=True)
+            worker.start()
+            try:
+                if i + 1 < len(chunks):
+                    draw(*chunks[i + 1])
+            finally:
+                worker.join()
+        eng.raise_kernel_failure()
+    kernel.finish()
+
+
 def noise_by_run(seeds, n_steps, std):
     """Sensor noise of a batch, run-major: ``(B, n_steps, 4)`` kPa, one generator per seed.
 
@@ -103,9 +162,7 @@ def noise_by_run(seeds, n_steps, std):
     engines read this layout.)
     """
     out = np.empty((len(seeds), n_steps, 4))
-    for b, s in enumerate(seeds):
-        np.random.default_rng(int(s)).standard_normal((n_steps, 4), out=out[b])
-    out *= std
+    _draw_noise(out, seeds, 0, len(seeds), std)
     return out
 
 
@@ -115,7 +172,7 @@ def noise_matrix(seeds, n_steps, std):
 
 
 def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = SIM_SUBSTEPS, delay: int = 0,
-             record_states: bool = False, progress=None, engine: str = "auto") -> SimResult:
+             record_states: bool = False, progress=None, engine: str = "auto", fuse: str = "auto") -> SimResult:
     """Simulate the closed loop on the nonlinear head.
 
     Parameters
@@ -147,6 +204,15 @@ def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = SIM_S
         ``"auto"`` (default): the compiled engine where a C compiler is available, else NumPy
         (:mod:`mimo_cmp.sim.engine`); ``"compiled"`` raises if it is not available;
         ``"numpy"`` is the reference path.
+    fuse : {"auto", "on", "off"}
+        Whether a controller that has an engine kernel (:meth:`Controller.engine_kernel
+        <mimo_cmp.controllers.base.Controller.engine_kernel>`: the paper's PI) is run inside the
+        compiled engine's C loop instead of being called from Python every sample: the same numbers
+        to the bit, without the per-sample Python (a batch of 1000 runs about twice as fast), but
+        with no per-sample compute time (``step_time`` is NaN). ``"auto"`` (default): for batches of
+        :data:`FUSE_MIN` runs or more; ``"on"``: whenever possible; ``"off"``: never. Never fused: the
+        NumPy engine, sensor freeze or dropout events (edited in Python), controllers without a kernel.
+        ``meta["engine"]["controller_in_engine"]`` says whether it was.
 
     Returns
     -------
@@ -193,6 +259,7 @@ def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = SIM_S
     n_substeps = validation.positive_int("n_substeps", n_substeps)
     delay = validation.nonnegative_int("delay", delay)
     engine = validation.choice("engine", engine, ENGINES)
+    fuse = validation.choice("fuse", fuse, FUSE)
     if abs(controller.dt - scenario.dt) > 1e-12:
         raise ValueError(f"controller dt {controller.dt} s differs from scenario dt {scenario.dt} s")
     # a large batch's heads are linearised for the integrator check on the other core while the noise is
@@ -210,7 +277,14 @@ def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = SIM_S
         refs = {}  # a batch often repeats one scenario object: its schedule is evaluated once
         ref = np.stack([refs[id(sc)] if id(sc) in refs else refs.setdefault(id(sc), sc.reference(t))
                         for sc in scenarios], axis=1)  # (n, B, 4)
-    noise = noise_by_run(seed_list, n, sen.noise_std)
+    # a batch that may run its controller inside the engine draws the noise of its first lane groups now and
+    # the rest while the engine runs the groups before (_run_fused); if it does not, the rest is drawn before
+    # the first sample (the same numbers either way); any other run draws it all now
+    pipeline = (progress is None and engine != "numpy" and fuse != "off" and (fuse == "on" or B >= FUSE_MIN)
+                and hasattr(controller, "engine_kernel"))
+    noise = np.empty((B, n, 4))
+    chunks = _noise_chunks(B) if pipeline else [(0, B)]
+    _draw_noise(noise, seed_list, *chunks[0], sen.noise_std)
     if sen.offset_max or sen.span_max or sen.drift_max:
         offset0, span, drift = sensor_errors(seed_list, sen)
     else:
@@ -237,10 +311,25 @@ def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = SIM_S
     edits = ev.freeze is not None or ev.dropout is not None
 
     controller.reset(y0=x[:, SL_P].copy(), u0=u0_da.copy())
-    at_rail = eng.read(0)
+    kernel = None
+    if fuse != "off" and (fuse == "on" or B >= FUSE_MIN) and not edits and hasattr(eng, "run_kernel"):
+        kernel = controller.engine_kernel(ref)
+    if kernel is None:
+        for lo, hi in chunks[1:]:  # the noise not drawn yet
+            _draw_noise(noise, seed_list, lo, hi, sen.noise_std)
+        at_rail = eng.read(0)
+    else:
+        _run_fused(eng, kernel, n, progress, lambda lo, hi: _draw_noise(noise, seed_list, lo, hi, sen.noise_std),
+                   chunks)
+        step_time[:] = np.nan
+        status[:] = "ok"
+        rail = y_rec[:n] >= p_max
+        if rail.any():  # as the loop below records them, reading by reading
+            flags["sensor_saturated"] = rail
+            status[rail.any(axis=(1, 2))] = "sensor_saturated"
     perf = _time.perf_counter
     step = controller.step
-    for k in range(n):
+    for k in range(0 if kernel is None else n, n):
         y = y_rec[k]
         if edits:
             if ev.freeze is not None:
@@ -287,7 +376,7 @@ def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = SIM_S
         "n_substeps": int(n_substeps),
         "delay_samples": int(delay),
         "dt": scenario.dt,
-        "engine": eng.describe(),
+        "engine": {**eng.describe(), "controller_in_engine": kernel is not None},
         "checks": checks,
         "sensor_errors": {"offset_kpa": sq(offset0[None])[0].tolist() if single else offset0.tolist(),
                           "span": sq(span[None])[0].tolist() if single else span.tolist(),

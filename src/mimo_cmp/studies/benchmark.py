@@ -51,6 +51,7 @@ from mimo_cmp.evaluation.baselines import (
 )
 from mimo_cmp.evaluation.realtime import reference_us
 from mimo_cmp.plants.params import Plant
+from mimo_cmp.sim.checks import clear_rate_cache
 from mimo_cmp.sim.engine import THREADS_ENV
 from mimo_cmp.sim.simulator import simulate
 from mimo_cmp.studies.options import positive_float, positive_int
@@ -135,21 +136,44 @@ def run(ctx, args) -> None:
     t_single, c_single, res = timed(lambda: simulate(plant, controller, sc, seeds=ctx.seed, n_substeps=n_sub), repeats)
     engine = res.meta["engine"]
     ctx.log(f"    engine: {engine['mode']}" + (f" ({engine.get('reason')})" if engine.get("reason") else ""))
+    # (a'') one run with the PI inside the compiled engine's loop (simulate(fuse="on")): the same numbers
+    t_fused = c_fused = None
+    if engine["mode"] == "compiled":
+        ctx.log(f"(a'') simulate, one {DURATION_S:g} s run, the PI inside the engine, best of {repeats}")
+        t_fused, c_fused, res_f = timed(lambda: simulate(plant, controller, sc, seeds=ctx.seed, n_substeps=n_sub,
+                                                         fuse="on"), repeats)
+        if not (res_f.meta["engine"]["controller_in_engine"] and np.array_equal(res_f.p, res.p)
+                and np.array_equal(res_f.u, res.u)):
+            raise AssertionError("the PI inside the engine gave other numbers than its Python step: broken")
     # (a') one run, NumPy engine
     ctx.log(f"(a') simulate, NumPy engine, one {DURATION_S:g} s run, best of {repeats}")
     t_np, c_np, res_np = timed(lambda: simulate(plant, controller, sc, seeds=ctx.seed, n_substeps=n_sub,
                                                 engine="numpy"), repeats)
     # (b) a batch in one call
     ctx.log(f"(b) simulate, batch of {n_batch} perturbed plants in one call")
+    # every batch below is timed as a first call on its heads: the integrator check's cached rates are
+    # cleared before each, so that each pays for linearising 1000 new heads
+    clear_rate_cache()
     t_batch, c_batch, res_b = timed(lambda: simulate(plants, controller, sc, seeds=seeds, n_substeps=n_sub), 1)
     # (the batch is timed once: it is long enough not to need repeats)
     if not np.all(np.isfinite(res_b.p)):
         raise FloatingPointError("non-finite pressures in the batch")
     threads_b = res_b.meta["engine"].get("threads", 1)
+    fused_b = bool(res_b.meta["engine"].get("controller_in_engine"))
+    # (b'') the same batch with the PI called from Python every sample, when (b) ran it inside the engine
+    t_batch_py = c_batch_py = None
+    if fused_b:
+        ctx.log("(b'') the same batch, the PI called from Python every sample (fuse='off')")
+        clear_rate_cache()
+        t_batch_py, c_batch_py, res_bp = timed(lambda: simulate(plants, controller, sc, seeds=seeds,
+                                                                n_substeps=n_sub, fuse="off"), 1)
+        if not np.array_equal(res_bp.p, res_b.p):
+            raise AssertionError("the PI inside the engine gave other numbers than its Python step: broken")
     # (b') the same batch on one thread, when (b) had more: what the threads gave (the same numbers)
     t_batch1 = c_batch1 = None
     if threads_b > 1:
         ctx.log(f"(b') the same batch on one thread ((b) used {threads_b}: {res_b.meta['engine']['threads_reason']})")
+        clear_rate_cache()
         with _env(THREADS_ENV, "1"):
             t_batch1, c_batch1, res_b1 = timed(lambda: simulate(plants, controller, sc, seeds=seeds,
                                                                 n_substeps=n_sub), 1)
@@ -168,6 +192,15 @@ def run(ctx, args) -> None:
     t_ctl_h, _, (p_ctl, _) = timed(
         lambda: per_sample_loop(plant, controller, sc_ctl, ctx.seed, control_integrator(plant.head)), 1)
     t_ctl = t_ctl_h * DURATION_S / h_ctl
+    # (a) again: the host's speed moves within minutes, so the one run is timed on both sides of the slow
+    # baselines and the best of all its repeats kept (the ratio then compares like with like)
+    ctx.log(f"(a) simulate, one {DURATION_S:g} s run, best of {repeats} more")
+    t_single2, c_single2, _ = timed(lambda: simulate(plant, controller, sc, seeds=ctx.seed, n_substeps=n_sub), repeats)
+    t_single, c_single = min(t_single, t_single2), min(c_single, c_single2)
+    if t_fused is not None:
+        t_fused2, c_fused2, _ = timed(lambda: simulate(plant, controller, sc, seeds=ctx.seed, n_substeps=n_sub,
+                                                       fuse="on"), repeats)
+        t_fused, c_fused = min(t_fused, t_fused2), min(c_fused, c_fused2)
     load_end = load_average()
     ref_end = reference_us()
 
@@ -198,13 +231,22 @@ def run(ctx, args) -> None:
 
     rows = [
         ("simulate, one run", t_single, 1.0, 1, c_single,
-         f"{engine['mode']} engine, RK4 x{n_sub}/sample; best of {repeats}; {1e6 * t_single / sc.n_steps:.3g} us "
+         f"{engine['mode']} engine, RK4 x{n_sub}/sample, the PI called from Python every sample; best of "
+         f"{2 * repeats} (half before, half after the baselines); {1e6 * t_single / sc.n_steps:.3g} us "
          "per sample incl. the controller"),
+        *([] if t_fused is None else [
+            ("simulate, one run, the PI inside the engine", t_fused, t_fused / t_single, 1, c_fused,
+             f"fuse='on': the same numbers bit for bit (checked); best of {2 * repeats}; "
+             f"{1e6 * t_fused / sc.n_steps:.3g} us per sample")]),
         ("simulate, NumPy engine, one run", t_np, t_np / t_single, 1, c_np,
          f"the fallback (MIMO_CMP_NO_COMPILE=1); best of {repeats}"),
         (f"simulate, batch of {n_batch} (one call)", t_batch, 1.0, n_batch, c_batch,
          f"{res_b.meta['engine']['mode']} engine, {threads_b} thread(s) ({res_b.meta['engine'].get('threads_reason', '')}); "
-         f"perturbed plants, distinct noise seeds; one repeat; {1e3 * t_batch / n_batch:.3g} ms per run"),
+         + ("the PI inside the engine (fuse='auto'); " if fused_b else "")
+         + f"perturbed plants, distinct noise seeds; one repeat; {1e3 * t_batch / n_batch:.3g} ms per run"),
+        *([] if t_batch_py is None else [
+            (f"simulate, batch of {n_batch}, the PI called from Python", t_batch_py, t_batch_py / t_batch, n_batch,
+             c_batch_py, f"fuse='off', {threads_b} thread(s); the same numbers bit for bit; one repeat")]),
         *([] if t_batch1 is None else [
             (f"simulate, batch of {n_batch}, one thread", t_batch1, t_batch1 / t_batch, n_batch, c_batch1,
              "MIMO_CMP_THREADS=1; the same numbers bit for bit; one repeat")]),
@@ -243,7 +285,13 @@ def run(ctx, args) -> None:
         ("one 10 s run: python-control / simulate, same run", ratio_ctl, ">= 50", bool(ratio_ctl >= 50)),
         (f"batch of {n_batch} runs, wall time, s", t_batch, "< 2 s" if n_batch == 1000 else "(1000 runs: < 2 s)",
          bool(t_batch < 2.0) if n_batch == 1000 else None),
+        *([] if t_fused is None else [
+            ("one 10 s run, the PI inside the engine: python-control / simulate(fuse='on')", t_ctl / t_fused,
+             "(reported)", None)]),
         (f"batch of {n_batch} runs, CPU time of this process, s", c_batch, "(reported)", None),
+        *([] if t_batch_py is None else [
+            (f"batch of {n_batch} runs, the PI called from Python (fuse='off'), wall time, s", t_batch_py,
+             "(reported)", None)]),
         (f"batch of {n_batch} runs, engine threads", threads_b, res_b.meta["engine"].get("threads_reason", ""), None),
         *([] if t_batch1 is None else [
             (f"batch of {n_batch} runs on one thread, wall time, s", t_batch1, "(reported)", None)]),
@@ -274,8 +322,11 @@ def run(ctx, args) -> None:
         baseline_solver=SOLVER,
         baseline_horizon_s={"solve_ivp": h_ivp, "python_control": h_ctl},
         repeats_best_of=repeats,
+        single_run_repeats="best of 2 x repeats: half before, half after the baselines",
+        batch_pi_in_engine=fused_b,
         wall_time_s={"simulate_single": t_single, "simulate_single_numpy": t_np, "simulate_batch": t_batch,
-                     "simulate_batch_one_thread": t_batch1,
+                     "simulate_batch_one_thread": t_batch1, "simulate_single_pi_in_engine": t_fused,
+                     "simulate_batch_pi_from_python": t_batch_py,
                      "solve_ivp_single_measured": t_ivp_h, "python_control_single_measured": t_ctl_h},
         cpu_time_s={"simulate_single": c_single, "simulate_single_numpy": c_np, "simulate_batch": c_batch},
         ratio_python_control_to_simulate=ratio_ctl,
