@@ -588,3 +588,11 @@ def test_the_catalogue_holds_at_least_100_cases_and_every_class():
     counts = {cls: sum(i.startswith(f"{cls}/") for i in ids) for cls in CLASSES}
     missing = [cls for cls, n in counts.items() if n == 0 and cls not in OWN_TESTS]
     assert not missing, counts
+
+
+def test_the_estimator_tradeoff_table_refuses_a_negative_process_noise(default_plant):
+    from mimo_cmp.evaluation.mpc_speed import estimator_tradeoff_table
+
+    for bad in ([-1.0], [float("nan")], []):
+        with pytest.raises(ValueError, match="kf_q_p must be finite and >= 0"):
+            estimator_tradeoff_table(default_plant, kf_q_p=bad)

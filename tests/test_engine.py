@@ -305,3 +305,24 @@ def test_progress_is_reported_as_the_python_loop_reports_it(default_plant, step)
                  fuse=fuse, progress=lambda k, n, seen=seen: seen.append((k, n)))
         calls[fuse] = seen
     assert calls["on"] == calls["off"] == [(k, step.n_steps) for k in range(0, step.n_steps, 100)]
+
+
+def test_saturated_readings_are_flagged_inside_the_engine_as_in_the_python_loop(default_plant):
+    """p_max = 15 kPa (psi typed for kPa): the overshoot pins readings at the rail; the same flags and statuses."""
+    import warnings
+
+    from mimo_cmp.sim.checks import SensorRangeWarning
+
+    plant = default_plant.replace(sensor=default_plant.sensor.replace(p_max=15.0))
+    sc = Scenario(1.5, [0.0], [[0.0, 0.0, 0.0, 14.0]], seed=2)
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SensorRangeWarning)
+        for fuse in ("off", "on"):
+            out[fuse] = simulate([plant] * 3, IntegralSeparationPI.paper_table2(), sc, seeds=[2, 3, 4], fuse=fuse)
+    a, b = out["off"], out["on"]
+    assert b.meta["engine"]["controller_in_engine"]
+    assert a.flags["sensor_saturated"].any()
+    np.testing.assert_array_equal(a.flags["sensor_saturated"], b.flags["sensor_saturated"])
+    assert list(a.status) == list(b.status) and "sensor_saturated" in set(b.status)
+    assert a.meta["checks"]["warnings"] == b.meta["checks"]["warnings"]

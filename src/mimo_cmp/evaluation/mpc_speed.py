@@ -340,6 +340,84 @@ def disturbance_model_table(truth, *, horizon=20, seed=0):
     return df
 
 
+#: process noise of the chamber pressures (kPa^2 per sample) swept by :func:`estimator_tradeoff_table`; the first
+#: is the NMPC family's default (:data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_P`)
+ESTIMATOR_KF_Q_P = (1e-3, 0.03, 0.1, 1.0)
+#: controllers shown beside the real-time NMPC in :func:`estimator_tradeoff_table`
+ESTIMATOR_REFERENCES = ("pi_paper_t2", "lqi")
+
+
+def estimator_tradeoff_table(truth, *, horizon=20, seed=0, kf_q_p=ESTIMATOR_KF_Q_P):
+    """The real-time NMPC's filter: coupling on the single-chamber steps against disturbance rejection.
+
+    The real-time NMPC (designed on the design head of ``truth``, told each scenario's wall limit as the
+    comparison tells it, :func:`~mimo_cmp.evaluation.table.wall_limit_needed`) with each pressure process
+    noise ``kf_q_p`` on the comparison's four single-chamber steps and three disturbance scenarios (same
+    noise seeds as the default comparison with ``seed``), and the paper's PI and LQI on the same. A larger
+    ``kf_q_p`` lets the filter follow the measured pressures, so the neighbours of a stepped chamber are
+    held closer, but the innovation then goes to the pressure states instead of the valve-offset
+    estimate, and disturbances are rejected more slowly (``docs/mpc.md``).
+
+    Parameters
+    ----------
+    truth : Plant
+    horizon : int
+    seed : int
+    kf_q_p : sequence of float, kPa^2 per sample
+
+    Returns
+    -------
+    DataFrame
+        One row per (controller, scenario): ``kf_q_p`` (NaN for the references), the coupling peak (psi) and
+        response time (s) of the steps, the event IAE (psi s) of the disturbances, and
+        ``coupling_over_pi`` (over the paper's PI's on the same step) and ``iae_over_best_reference`` (over
+        the best reference controller's on the same disturbance).
+    """
+    import pandas as pd
+
+    from mimo_cmp import scenarios as suite_mod
+    from mimo_cmp.controllers.mpc.rti import RTINMPC
+    from mimo_cmp.evaluation.runs import run_controller
+    from mimo_cmp.evaluation.table import controller_rows, wall_limit_needed
+    from mimo_cmp.registry import design_head, make
+
+    kf_q_p = [float(q) for q in kf_q_p]
+    if not kf_q_p or not all(np.isfinite(q) and q >= 0 for q in kf_q_p):
+        raise ValueError(f"kf_q_p must be finite and >= 0, got {kf_q_p}")
+    design = design_head(truth)
+    entries = [e for e in suite_mod.suite(seed=seed) if e.group in ("single", "disturbance")]
+    rows = []
+
+    def add(name, q, e, r):
+        rows.append({"controller": name, "kf_q_p": q, "scenario": e.name, "group": e.group,
+                     "coupling_peak_psi": r["coupling_peak_psi"] if e.group == "single" else np.nan,
+                     "response_time_s": r["response_time_s"] if e.group == "single" else np.nan,
+                     "event_iae_psi_s": r["event_iae_psi_s"] if e.group == "disturbance" else np.nan})
+
+    for q in kf_q_p:
+        base = RTINMPC(head=design, horizon=horizon, kf_q_p=q)
+        groups = {}
+        for e in entries:
+            groups.setdefault(wall_limit_needed(base, [e.scenario]), []).append(e)
+        for need, group in groups.items():
+            ctrl = base if need is None else RTINMPC(**{**base.hyperparameters(), "dp_max": need})
+            out, _, _ = run_controller("nmpc_rti", ctrl.design(), group, truth)
+            for e, r in zip(group, out):
+                add("nmpc_rti", q, e, r)
+    for name in ESTIMATOR_REFERENCES:
+        by_name, _, _ = controller_rows(name, make(name, design), entries, design, truth)
+        for e in entries:
+            add(name, np.nan, e, by_name[e.name])
+    df = pd.DataFrame(rows)
+    pi = df[df.controller == "pi_paper_t2"].set_index("scenario")["coupling_peak_psi"]
+    best = df[df.controller.isin(ESTIMATOR_REFERENCES)].groupby("scenario")["event_iae_psi_s"].min()
+    df["coupling_over_pi"] = [r.coupling_peak_psi / pi[r.scenario] if r.group == "single" else np.nan
+                              for r in df.itertuples()]
+    df["iae_over_best_reference"] = [r.event_iae_psi_s / best[r.scenario] if r.group == "disturbance" else np.nan
+                                     for r in df.itertuples()]
+    return df
+
+
 def _rti_qps(plant, horizon, duration, seed):
     """The QPs of one closed-loop run of the real-time NMPC on the speed scenario, as explicit dense QPs.
 

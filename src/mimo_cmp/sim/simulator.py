@@ -28,7 +28,10 @@ change the equations, held over the sample; the pad volume moves linearly within
 A batch of runs (different parameter sets and/or noise seeds) is simulated
 in one call: states have shape ``(B, 15)`` and the controller is stepped once per sample for
 the whole batch, never in a Python loop over runs; every run gives the same bits alone as in
-any batch. Accuracy of the default (measured against Radau at tol 1e-10, and tested in
+any batch. The paper's PI can also run inside the compiled engine's loop (``fuse``; by default
+for batches of :data:`FUSE_MIN` runs or more): step 2 is then done in C, each lane group of runs
+going through all its samples without returning to Python, with the same bits as its Python step
+and no per-sample compute time (``step_time`` is NaN). Accuracy of the default (measured against Radau at tol 1e-10, and tested in
 ``tests/test_physics.py``): the pressure error stays below about 1.1e-4 kPa while the flow
 limits are inactive, and below about 2.5e-3 kPa (0.0004 psi, a sixth of the sensor noise of
 0.014 kPa) when random commands slam the valves and the flow clip makes the right-hand side
@@ -55,7 +58,7 @@ from mimo_cmp.sim.events import EventSchedule
 from mimo_cmp.sim.result import SimResult
 from mimo_cmp.sim.scenario import Scenario
 
-__all__ = ["simulate", "rk4", "noise_matrix", "noise_by_run", "initial_pressures", "ENGINES"]
+__all__ = ["simulate", "rk4", "noise_matrix", "noise_by_run", "initial_pressures", "ENGINES", "FUSE", "FUSE_MIN"]
 
 #: what ``simulate(engine=...)`` accepts
 ENGINES = ("auto", "compiled", "numpy")
@@ -141,15 +144,25 @@ def _run_fused(eng, kernel, n, progress, draw, chunks):
                 progress(k, n)
             eng.run_kernel(kernel, k0, n)
     else:
+        errors = []
+
+        def run(groups):
+            try:
+                eng.run_kernel(kernel, 0, n, groups)
+            except BaseException as exc:  # noqa: BLE001 - raised in the caller's thread below
+                errors.append(exc)
+
         for i, (lo, hi) in enumerate(chunks):
-            worker = threading.Thread(target=eng.run_kernel, args=(kernel, 0, n, (lo // LANES, -(-hi // LANES))),
-                                      name="mimo_cmp-engine", daemon=True)
+            worker = threading.Thread(target=run, args=((lo // LANES, -(-hi // LANES)),), name="mimo_cmp-engine",
+                                      daemon=True)
             worker.start()
             try:
                 if i + 1 < len(chunks):
                     draw(*chunks[i + 1])
             finally:
                 worker.join()
+            if errors:
+                raise errors[0]
         eng.raise_kernel_failure()
     kernel.finish()
 
