@@ -47,7 +47,7 @@ def step_times(name, ctrl, truth, design, scenario) -> dict:
         left out), ``n_steps``.
     """
     variant, _ = told(name, ctrl, wall_limit_needed(ctrl, [scenario]), design)
-    res = simulate(truth, variant, scenario)
+    res = simulate(truth, variant, scenario, fuse="off")  # timed every sample, never inside the engine
     st = res.step_time[1:] * 1e6
     return {"step_median_us": float(np.median(st)), "step_p99_us": float(np.percentile(st, 99)),
             "step_max_us": float(np.max(st)), "n_steps": int(st.size)}

@@ -269,7 +269,8 @@ def simulate_grouped(name, ctrl, truth, scenarios, *, delay=0):
     for idx in groups.values():
         scs = [scenarios[j] for j in idx]
         try:
-            res = simulate(truth, ctrl, scs if len(scs) > 1 else scs[0], delay=delay)
+            # fuse='off': the controller called every sample, so that its step times go to timing.csv
+            res = simulate(truth, ctrl, scs if len(scs) > 1 else scs[0], delay=delay, fuse="off")
         except Exception as exc:  # one failed run must not hide the others; its rows say why
             for j in idx:
                 results[j] = f"simulation raised {type(exc).__name__}: {exc}"
