@@ -293,8 +293,8 @@ def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = SIM_S
     # a batch that may run its controller inside the engine draws the noise of its first lane groups now and
     # the rest while the engine runs the groups before (_run_fused); if it does not, the rest is drawn before
     # the first sample (the same numbers either way); any other run draws it all now
-    pipeline = (progress is None and engine != "numpy" and fuse != "off" and (fuse == "on" or B >= FUSE_MIN)
-                and hasattr(controller, "engine_kernel"))
+    want_fuse = fuse == "on" or (fuse == "auto" and B >= FUSE_MIN)
+    pipeline = progress is None and engine != "numpy" and want_fuse and hasattr(controller, "engine_kernel")
     noise = np.empty((B, n, 4))
     chunks = _noise_chunks(B) if pipeline else [(0, B)]
     _draw_noise(noise, seed_list, *chunks[0], sen.noise_std)
@@ -325,7 +325,7 @@ def simulate(plant, controller, scenario, *, seeds=None, n_substeps: int = SIM_S
 
     controller.reset(y0=x[:, SL_P].copy(), u0=u0_da.copy())
     kernel = None
-    if fuse != "off" and (fuse == "on" or B >= FUSE_MIN) and not edits and hasattr(eng, "run_kernel"):
+    if want_fuse and not edits and hasattr(eng, "run_kernel"):
         kernel = controller.engine_kernel(ref)
     if kernel is None:
         for lo, hi in chunks[1:]:  # the noise not drawn yet
