@@ -1,5 +1,6 @@
 """The controller comparison study (mimo_cmp.studies.comparison): coverage, notes, ranking, bound, reproducibility."""
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -249,6 +250,44 @@ def test_constrained_controllers_are_told_the_wall_allowance_they_are_judged_aga
     assert ctrl is mpc and note == ""  # (1.0, 1.4, 1.8, 1.8) psi respects 0.5 psi: the default limit
     pi = make("pi_paper_t2", dh)
     assert T.told_limits("pi_paper_t2", pi, [single, wall], dh) == [(pi, [single, wall], "")]
+
+
+def test_a_told_controller_keeps_its_own_hyperparameters_and_equals_the_registrys_variant():
+    """``told`` changes ``dp_max`` only: a non-default hyperparameter survives, and for a registry-built
+    controller the variant steps bit for bit as ``make(name, design, dp_max=...)``."""
+    from mimo_cmp.controllers.mpc.rti import RTINMPC
+    from mimo_cmp.registry import design_head, make, rebuild
+    from mimo_cmp.sim.simulator import simulate
+
+    truth = Plant.default()
+    dh = design_head(truth)
+    single = S.single_chamber_step(1, 1.0)
+    need = T.wall_limit_needed(make("mpc_daqp", dh), [single.scenario])
+    assert need is not None
+    short = dataclasses.replace(single.scenario, duration=0.3)
+    for name in ("mpc_daqp", "pi_paper_t2+sup", "mpc_daqp+sup"):
+        ctrl = make(name, dh)
+        variant, note = T.told(name, ctrl, need, dh)
+        assert variant is not ctrl and "wall limit" in note
+        assert variant.hyperparameters()["dp_max"] == need and ctrl.hyperparameters()["dp_max"] != need
+        reference = make(name, dh, dp_max=need)
+        assert type(variant) is type(reference) and variant.name == reference.name == name
+        a, b = simulate(truth, variant, short), simulate(truth, reference, short)
+        assert np.array_equal(a.u, b.u), name
+    # the wrapped MPC is told the limit too; the wrapped PI has none
+    assert T.told("mpc_daqp+sup", make("mpc_daqp+sup", dh), need, dh)[0].controller.settings.dp_max == need
+    # a hand-built real-time NMPC keeps its filter and horizon (the registry's variant would not)
+    rti = RTINMPC(head=dh, horizon=12, kf_q_p=0.1).design()
+    variant, _ = T.told("nmpc_rti", rti, need, dh)
+    assert {**rti.hyperparameters(), "dp_max": need} == variant.hyperparameters()
+    assert variant.settings.horizon == 12 and variant.kf_q_p == 0.1 and variant.model is not None
+    # what make refuses, rebuild refuses
+    with pytest.raises(TypeError, match="no hyperparameter overrides"):
+        rebuild("pi_paper_t2", make("pi_paper_t2", dh), dh, dp_max=need)
+    with pytest.raises(TypeError, match="supervised"):
+        rebuild("pi_paper_t2+sup", make("pi_paper_t2", dh), dh, dp_max=need)
+    with pytest.raises(KeyError, match="unknown controller"):
+        rebuild("no_such_controller", rti, dh)
 
 
 def test_only_the_mpc_family_takes_overrides():

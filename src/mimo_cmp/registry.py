@@ -123,6 +123,7 @@ __all__ = [
     "known_names",
     "make",
     "midpoint_decouplers",
+    "rebuild",
     "sequential_gains",
     "split_supervised",
     "supports_overrides",
@@ -415,8 +416,62 @@ def design_model_for(name, plant_or_model):
     name = split_supervised(name)[0]
     if name not in REGISTRY:
         raise KeyError(f"unknown controller {name!r}; registered: {', '.join(REGISTRY)}")
+    if name == "nmpc_rti" and isinstance(plant_or_model, LinearModel):
+        return plant_or_model  # the real-time scheme on a linear model (see its factory)
     op = DESIGN_OP_PSI[name]
     return None if op is None else design_model(plant_or_model, op)
+
+
+def rebuild(name, ctrl, plant_or_model, **changes):
+    """``ctrl`` with some hyperparameters changed, designed the way the registry designs ``name``.
+
+    Unlike ``make(name, plant_or_model, **changes)``, every other hyperparameter of ``ctrl`` is
+    kept (a non-default horizon, filter noise, tuned gains), and nothing is tuned again: the new
+    controller is ``clone(ctrl, **changes)`` designed on :func:`design_model_for` ``(name,
+    plant_or_model)``. For a controller built by :func:`make` with the same ``changes`` the two
+    are the same controller (its commands bit for bit, ``tests/test_comparison.py``).
+
+    Parameters
+    ----------
+    name : str
+        Registry name of ``ctrl`` (with :data:`SUPERVISED_SUFFIX` for a supervised one).
+    ctrl : Controller
+        Built by :func:`make` ``(name, plant_or_model)`` or by hand with the same class.
+    plant_or_model : Plant or LinearModel
+        What ``ctrl`` is designed on.
+    **changes
+        As :func:`make`'s overrides: hyperparameters of the MPC family (e.g. ``dp_max=``, kPa); for a
+        supervised controller also its interlock's ``dp_max`` and ``p_max`` (kPa), given to the
+        wrapped controller too when it is of the MPC family, as :func:`make` does.
+
+    Returns
+    -------
+    Controller
+        A new controller (``ctrl`` is not changed), designed, with ``ctrl``'s ``name``.
+    """
+    from mimo_cmp.controllers.base import clone
+
+    base, suffixed = split_supervised(name)
+    if base not in REGISTRY:
+        raise KeyError(f"unknown controller {base!r}; registered: {', '.join(REGISTRY)}")
+    if suffixed:
+        from mimo_cmp.safety import Supervisor
+
+        if not isinstance(ctrl, Supervisor):
+            raise TypeError(f"{name} names a supervised controller, got a {type(ctrl).__name__}")
+        sup_kw = {k: changes[k] for k in _SUPERVISOR_OVERRIDES if k in changes}
+        inner_kw = dict(changes) if supports_overrides(base) else {
+            k: v for k, v in changes.items() if k not in _SUPERVISOR_OVERRIDES}
+        inner = rebuild(base, ctrl.controller, plant_or_model, **inner_kw)
+        out = Supervisor(**{**ctrl.hyperparameters(), "controller": inner, **sup_kw})
+        out.name = ctrl.name
+        return out
+    if changes and not supports_overrides(base):
+        raise TypeError(f"{base} takes no hyperparameter overrides (got {sorted(changes)}); only the MPCs do: "
+                        f"{', '.join([*MPC_BACKENDS, *MPC_LTV_BACKENDS, *NMPC_NAMES])}")
+    out = clone(ctrl, **changes)
+    out.design(design_model_for(base, plant_or_model))
+    return out
 
 
 def midpoint_decouplers(dh):

@@ -377,8 +377,7 @@ def estimator_tradeoff_table(truth, *, horizon=20, seed=0, kf_q_p=ESTIMATOR_KF_Q
 
     from mimo_cmp import scenarios as suite_mod
     from mimo_cmp.controllers.mpc.rti import RTINMPC
-    from mimo_cmp.evaluation.runs import run_controller
-    from mimo_cmp.evaluation.table import controller_rows, wall_limit_needed
+    from mimo_cmp.evaluation.table import controller_rows
     from mimo_cmp.registry import design_head, make
 
     kf_q_p = [float(q) for q in kf_q_p]
@@ -395,15 +394,10 @@ def estimator_tradeoff_table(truth, *, horizon=20, seed=0, kf_q_p=ESTIMATOR_KF_Q
                      "event_iae_psi_s": r["event_iae_psi_s"] if e.group == "disturbance" else np.nan})
 
     for q in kf_q_p:
-        base = RTINMPC(head=design, horizon=horizon, kf_q_p=q)
-        groups = {}
+        by_name, _, _ = controller_rows("nmpc_rti", RTINMPC(head=design, horizon=horizon, kf_q_p=q).design(), entries,
+                                        design, truth)
         for e in entries:
-            groups.setdefault(wall_limit_needed(base, [e.scenario]), []).append(e)
-        for need, group in groups.items():
-            ctrl = base if need is None else RTINMPC(**{**base.hyperparameters(), "dp_max": need})
-            out, _, _ = run_controller("nmpc_rti", ctrl.design(), group, truth)
-            for e, r in zip(group, out):
-                add("nmpc_rti", q, e, r)
+            add("nmpc_rti", q, e, by_name[e.name])
     for name in ESTIMATOR_REFERENCES:
         by_name, _, _ = controller_rows(name, make(name, design), entries, design, truth)
         for e in entries:

@@ -93,15 +93,16 @@ def wall_limit_needed(ctrl, scenarios):
 def told(name, ctrl, dp_max, design):
     """``ctrl`` told the wall limit ``dp_max`` (kPa; ``None``: as it is) and the note for its rows.
 
-    The variant is designed by the registry (:func:`mimo_cmp.registry.make` with the override)
-    on the same design head.
+    The variant is ``ctrl`` with only ``dp_max`` changed, designed on the same design head the way
+    the registry designs ``name`` (:func:`mimo_cmp.registry.rebuild`): every other hyperparameter of
+    ``ctrl`` is kept.
     """
     if dp_max is None:
         return ctrl, ""
-    from mimo_cmp.registry import make
+    from mimo_cmp.registry import rebuild
 
     dp_own = float(ctrl.hyperparameters()["dp_max"])
-    return (make(name, design, ctrl.dt, dp_max=dp_max),
+    return (rebuild(name, ctrl, design, dp_max=dp_max),
             f"wall limit dp_max = {kpa_to_psi(dp_max):.3g} psi (the schedule asks for more than "
             f"{kpa_to_psi(dp_own):.3g} psi)")
 
