@@ -596,3 +596,7 @@ def test_the_estimator_tradeoff_table_refuses_a_negative_process_noise(default_p
     for bad in ([-1.0], [float("nan")], []):
         with pytest.raises(ValueError, match="kf_q_p must be finite and >= 0"):
             estimator_tradeoff_table(default_plant, kf_q_p=bad)
+    # the disturbance's random walk: one per kf_q_p, finite and positive (checked before any run)
+    for bad in ([1.0], [1.0, 0.0], [1.0, float("inf")]):
+        with pytest.raises(ValueError, match="kf_q_d must be finite, > 0 and one per kf_q_p"):
+            estimator_tradeoff_table(default_plant, kf_q_p=[1e-3, 0.1], kf_q_d=bad)

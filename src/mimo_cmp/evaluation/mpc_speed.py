@@ -340,35 +340,41 @@ def disturbance_model_table(truth, *, horizon=20, seed=0):
     return df
 
 
-#: process noise of the chamber pressures (kPa^2 per sample) swept by :func:`estimator_tradeoff_table`; the first
-#: is the NMPC family's default (:data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_P`)
-ESTIMATOR_KF_Q_P = (1e-3, 0.03, 0.1, 1.0)
+#: the filter tunings of :func:`estimator_tradeoff_table`: process noise of the chamber pressures ``kf_q_p`` and
+#: the disturbance's random walk ``kf_q_d`` (kPa^2 per sample), in pairs; the first is the real-time NMPC's default
+#: (:data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_P`, :data:`~mimo_cmp.controllers.mpc.rti.RTI_KF_Q_D`), the
+#: next three raise ``kf_q_p`` alone, the last two raise ``kf_q_d`` with it
+ESTIMATOR_KF_Q_P = (1e-3, 0.03, 0.1, 1.0, 0.1, 0.1)
+ESTIMATOR_KF_Q_D = (1.0, 1.0, 1.0, 1.0, 3.0, 10.0)
 #: controllers shown beside the real-time NMPC in :func:`estimator_tradeoff_table`
 ESTIMATOR_REFERENCES = ("pi_paper_t2", "lqi")
 
 
-def estimator_tradeoff_table(truth, *, horizon=20, seed=0, kf_q_p=ESTIMATOR_KF_Q_P):
+def estimator_tradeoff_table(truth, *, horizon=20, seed=0, kf_q_p=ESTIMATOR_KF_Q_P, kf_q_d=ESTIMATOR_KF_Q_D):
     """The real-time NMPC's filter: coupling on the single-chamber steps against disturbance rejection.
 
     The real-time NMPC (designed on the design head of ``truth``, told each scenario's wall limit as the
-    comparison tells it, :func:`~mimo_cmp.evaluation.table.wall_limit_needed`) with each pressure process
-    noise ``kf_q_p`` on the comparison's four single-chamber steps and three disturbance scenarios (same
-    noise seeds as the default comparison with ``seed``), and the paper's PI and LQI on the same. A larger
-    ``kf_q_p`` lets the filter follow the measured pressures, so the neighbours of a stepped chamber are
-    held closer, but the innovation then goes to the pressure states instead of the valve-offset
-    estimate, and disturbances are rejected more slowly (``docs/mpc.md``).
+    comparison tells it, :func:`~mimo_cmp.evaluation.table.told_limits`) with each filter tuning
+    ``(kf_q_p[i], kf_q_d[i])`` on the comparison's four single-chamber steps and three disturbance
+    scenarios (same noise seeds as the default comparison with ``seed``), and the paper's PI and LQI on the
+    same. A larger ``kf_q_p`` lets the filter follow the measured pressures, so the neighbours of a stepped
+    chamber are held closer, but the innovation then goes to the pressure states instead of the
+    valve-offset estimate, and disturbances are rejected more slowly; a larger ``kf_q_d`` moves the other
+    way (``docs/mpc.md``).
 
     Parameters
     ----------
     truth : Plant
     horizon : int
     seed : int
-    kf_q_p : sequence of float, kPa^2 per sample
+    kf_q_p, kf_q_d : sequence of float, kPa^2 per sample
+        The pressures' process noise and the disturbance's random walk, in pairs (the same length; ``kf_q_d``
+        > 0); ``kf_q_d = None``: :data:`~mimo_cmp.controllers.mpc.rti.RTI_KF_Q_D` for every one.
 
     Returns
     -------
     DataFrame
-        One row per (controller, scenario): ``kf_q_p`` (NaN for the references), the coupling peak (psi) and
+        One row per (controller, scenario): ``kf_q_p`` and ``kf_q_d`` (NaN for the references), the coupling peak (psi) and
         response time (s) of the steps, the event IAE (psi s) of the disturbances, and
         ``coupling_over_pi`` (over the paper's PI's on the same step) and ``iae_over_best_reference`` (over
         the best reference controller's on the same disturbance).
@@ -376,32 +382,35 @@ def estimator_tradeoff_table(truth, *, horizon=20, seed=0, kf_q_p=ESTIMATOR_KF_Q
     import pandas as pd
 
     from mimo_cmp import scenarios as suite_mod
-    from mimo_cmp.controllers.mpc.rti import RTINMPC
+    from mimo_cmp.controllers.mpc.rti import RTI_KF_Q_D, RTINMPC
     from mimo_cmp.evaluation.table import controller_rows
     from mimo_cmp.registry import design_head, make
 
     kf_q_p = [float(q) for q in kf_q_p]
     if not kf_q_p or not all(np.isfinite(q) and q >= 0 for q in kf_q_p):
         raise ValueError(f"kf_q_p must be finite and >= 0, got {kf_q_p}")
+    kf_q_d = [RTI_KF_Q_D] * len(kf_q_p) if kf_q_d is None else [float(q) for q in kf_q_d]
+    if len(kf_q_d) != len(kf_q_p) or not all(np.isfinite(q) and q > 0 for q in kf_q_d):
+        raise ValueError(f"kf_q_d must be finite, > 0 and one per kf_q_p ({len(kf_q_p)}), got {kf_q_d}")
     design = design_head(truth)
     entries = [e for e in suite_mod.suite(seed=seed) if e.group in ("single", "disturbance")]
     rows = []
 
-    def add(name, q, e, r):
-        rows.append({"controller": name, "kf_q_p": q, "scenario": e.name, "group": e.group,
+    def add(name, q, qd, e, r):
+        rows.append({"controller": name, "kf_q_p": q, "kf_q_d": qd, "scenario": e.name, "group": e.group,
                      "coupling_peak_psi": r["coupling_peak_psi"] if e.group == "single" else np.nan,
                      "response_time_s": r["response_time_s"] if e.group == "single" else np.nan,
                      "event_iae_psi_s": r["event_iae_psi_s"] if e.group == "disturbance" else np.nan})
 
-    for q in kf_q_p:
-        by_name, _, _ = controller_rows("nmpc_rti", RTINMPC(head=design, horizon=horizon, kf_q_p=q).design(), entries,
-                                        design, truth)
+    for q, qd in zip(kf_q_p, kf_q_d):
+        rti = RTINMPC(head=design, horizon=horizon, kf_q_p=q, kf_q_d=qd).design()
+        by_name, _, _ = controller_rows("nmpc_rti", rti, entries, design, truth)
         for e in entries:
-            add("nmpc_rti", q, e, by_name[e.name])
+            add("nmpc_rti", q, qd, e, by_name[e.name])
     for name in ESTIMATOR_REFERENCES:
         by_name, _, _ = controller_rows(name, make(name, design), entries, design, truth)
         for e in entries:
-            add(name, np.nan, e, by_name[e.name])
+            add(name, np.nan, np.nan, e, by_name[e.name])
     df = pd.DataFrame(rows)
     pi = df[df.controller == "pi_paper_t2"].set_index("scenario")["coupling_peak_psi"]
     best = df[df.controller.isin(ESTIMATOR_REFERENCES)].groupby("scenario")["event_iae_psi_s"].min()

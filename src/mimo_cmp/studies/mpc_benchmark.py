@@ -20,7 +20,8 @@ condensed QP, split into what can be done before the measurement and what cannot
 :func:`~mimo_cmp.evaluation.mpc_speed.disturbance_model_table`: the real-time NMPC with the
 input and with the output disturbance model on the comparison's disturbance scenarios, and
 :func:`~mimo_cmp.evaluation.mpc_speed.estimator_tradeoff_table`: its filter's pressure process noise
-swept, coupling on the single-chamber steps against the event IAE of the disturbances.
+and disturbance random walk swept, coupling on the single-chamber steps against the event IAE of the
+disturbances.
 
 Differential pressure. From a vented head (0 psi) to the radial profile
 (1.0, 1.4, 1.8, 1.8) psi: the final state respects the wall limit
@@ -86,7 +87,8 @@ def _rti(ctx, args, plant, duration):
                         title="Disturbance models of the nonlinear MPC family (real-time NMPC, designed on the design "
                               "head): event IAE on the comparison's disturbance scenarios, psi s")
         ctx.write_table("rti_estimator", estimator_tradeoff_table(plant, horizon=N, seed=ctx.seed),
-                        title="The real-time NMPC's filter (pressure process noise kf_q_p, kPa^2 per sample): coupling "
+                        title="The real-time NMPC's filter (pressure process noise kf_q_p and disturbance random walk "
+                              "kf_q_d, kPa^2 per sample): coupling "
                               "peak on the single-chamber steps (psi) against event IAE on the disturbances (psi s), "
                               "beside the paper's PI and LQI")
 
