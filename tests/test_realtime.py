@@ -8,7 +8,7 @@ import pytest
 
 from mimo_cmp import scenarios as S
 from mimo_cmp.controllers.pi import IntegralSeparationPI
-from mimo_cmp.evaluation.realtime import BUDGET_FRACTION, best_realtime, latency_rows, realtime_table
+from mimo_cmp.evaluation.realtime import BUDGET_FRACTION, best_realtime, latency_rows, realtime_table, verdict_by_speed
 from mimo_cmp.evaluation.table import compare
 from mimo_cmp.plants.actuators import held_reading_inverse, sensor_errors
 from mimo_cmp.plants.params import Plant
@@ -45,6 +45,49 @@ def test_best_realtime_when_the_leader_is_real_time_and_when_none_is():
     assert best_realtime(summ, _rt({"a": 6000.0, "b": 9000.0})) is None
     # a budget exactly reached is not under it
     assert best_realtime(summ, _rt({"a": 5000.0, "b": 9000.0})) is None
+
+
+def _rt_on(ratios, reference):
+    """A realtime table measured on a machine whose reference workload takes ``reference`` us."""
+    rt = _rt({c: q * reference for c, q in ratios.items()})
+    rt["reference_us"] = reference
+    rt["p99_over_reference"] = list(ratios.values())
+    return rt
+
+
+def test_verdict_by_speed_lists_the_verdict_over_machine_speeds_and_agrees_with_best_realtime():
+    summ = _summary(["a", "b", "c", "d"], [1.0, 2.0, 3.0, 4.0])
+    ratios = {"a": 40.0, "b": 10.0, "c": 20.0, "d": 5.0}  # real-time below 125, 500, 250, 1000 us of reference
+    ranges = verdict_by_speed(summ, _rt_on(ratios, 100.0))
+    # fastest machines: a; then b (c is never the verdict: b, ranked above it, lasts longer); then d
+    assert ranges["controller"].tolist() == ["a", "b", "d"]
+    np.testing.assert_allclose(ranges["from_reference_us"], [0.0, 125.0, 500.0])
+    np.testing.assert_allclose(ranges["to_reference_us"], [125.0, 500.0, 1000.0])
+    assert ranges["position"].tolist() == [1, 2, 4]
+    # the same verdict best_realtime gives when the table is measured on such a machine (the ratios held)
+    for reference in (50.0, 124.0, 126.0, 300.0, 499.0, 501.0, 999.0):
+        here = best_realtime(summ, _rt_on(ratios, reference))["controller"]
+        row = ranges[(ranges.from_reference_us <= reference) & (reference < ranges.to_reference_us)]
+        assert row["controller"].tolist() == [here], reference
+    assert best_realtime(summ, _rt_on(ratios, 1001.0)) is None  # slower than every range: none is real-time
+    # unranked controllers (no position) and rows without a ratio are not a verdict
+    summ.loc[summ.controller == "a", "position"] = np.nan
+    rt = _rt_on(ratios, 100.0)
+    rt.loc[rt.controller == "b", "p99_over_reference"] = np.nan
+    assert verdict_by_speed(summ, rt)["controller"].tolist() == ["c", "d"]
+
+
+def test_the_report_puts_the_verdict_by_speed_in_words():
+    from mimo_cmp.studies.reports import _by_speed
+
+    summ = _summary(["a", "b"], [1.0, 2.0])
+    rt = _rt_on({"a": 40.0, "b": 10.0}, 100.0)
+    best = {**best_realtime(summ, rt), "by_speed": verdict_by_speed(summ, rt).to_dict("records")}
+    text = " ".join(_by_speed(best, rt))
+    assert "a (position 1) up to 125 us (1.2x this one's) (the verdict here)" in text
+    assert "b (position 2) 125-500 us (5x this one's)" in text
+    assert "this one: 100 us" in text
+    assert _by_speed({**best, "by_speed": []}, rt) == []
 
 
 def test_delay_shifts_the_applied_command_by_whole_samples(default_plant):
@@ -87,6 +130,10 @@ def test_realtime_table_and_latency_rows_on_cheap_controllers():
     # the machine's speed beside each run: a positive time, and the p99 in its units
     assert (rt["reference_us"] > 0).all() and np.isfinite(rt["reference_us"]).all()
     np.testing.assert_allclose(rt["p99_over_reference"], rt["step_p99_us"] / rt["reference_us"], rtol=1e-12)
+    # the slowest machine (by its reference time) on which each stays real-time: real-time here iff it is above ours
+    np.testing.assert_allclose(rt["real_time_up_to_reference_us"], rt["budget_us"] / rt["p99_over_reference"],
+                               rtol=1e-12)
+    assert (rt["real_time"] == (rt["reference_us"] < rt["real_time_up_to_reference_us"])).all()
     lat = latency_rows(names, controllers, entries, truth, dh, table, delay=1)
     assert len(lat) == 4 and set(lat["scenario"]) == {e.name for e in entries}
     # the delay-free column is the comparison's own number

@@ -14,7 +14,9 @@ verdict says on which machine it was measured. Beside each controller's run the 
 fixed reference workload (:func:`reference_us`: the dense linear algebra and the small NumPy
 operations an MPC step is made of) on the same machine at the same moment, so that
 ``p99_over_reference`` compares runs made on different machines or under different loads (the
-verdict itself stays in microseconds: the head's sample time is). :func:`latency_rows` shows what one sample
+verdict itself stays in microseconds: the head's sample time is). :func:`verdict_by_speed` turns that into
+the verdict on a slower or faster machine: the reference workload's time up to which each controller
+stays real-time, and which controller the verdict names over which range of it. :func:`latency_rows` shows what one sample
 of computation delay (:func:`~mimo_cmp.sim.simulator.simulate`'s ``delay``) does to chosen
 controllers.
 """
@@ -31,7 +33,8 @@ from mimo_cmp.evaluation.ranking import PRIMARY
 from mimo_cmp.evaluation.table import controller_rows, told, wall_limit_needed
 from mimo_cmp.sim.simulator import simulate
 
-__all__ = ["BUDGET_FRACTION", "step_times", "reference_us", "realtime_table", "best_realtime", "latency_rows"]
+__all__ = ["BUDGET_FRACTION", "step_times", "reference_us", "realtime_table", "best_realtime", "verdict_by_speed",
+           "latency_rows"]
 
 #: a controller is real-time when its p99 step time is under this fraction of the sample time
 BUDGET_FRACTION = 0.5
@@ -120,7 +123,10 @@ def realtime_table(controllers, truth, design, scenario, *, dt=None, log=None):
         ``controller``, ``cost_class``, ``step_median_us``, ``step_p99_us``, ``step_max_us``, ``budget_us``
         (:data:`BUDGET_FRACTION` x dt), ``real_time`` (p99 under the budget), ``margin`` (budget / p99),
         ``load_1min`` (the machine's load average while it was measured), ``reference_us`` (:func:`reference_us`
-        timed just before the controller's run) and ``p99_over_reference`` (the p99 in units of it).
+        timed just before the controller's run), ``p99_over_reference`` (the p99 in units of it) and
+        ``real_time_up_to_reference_us`` (``budget_us / p99_over_reference``: the slowest machine, by its
+        reference time, on which the controller would still be real-time if its step time scales with the
+        reference workload; :func:`verdict_by_speed`).
     """
     import pandas as pd
 
@@ -132,7 +138,8 @@ def realtime_table(controllers, truth, design, scenario, *, dt=None, log=None):
         t = step_times(name, c, truth, design, scenario)
         rows.append({"controller": name, "cost_class": c.capabilities.cost, **t, "budget_us": budget,
                      "real_time": bool(t["step_p99_us"] < budget), "margin": budget / t["step_p99_us"],
-                     "load_1min": _load(), "reference_us": ref, "p99_over_reference": t["step_p99_us"] / ref})
+                     "load_1min": _load(), "reference_us": ref, "p99_over_reference": t["step_p99_us"] / ref,
+                     "real_time_up_to_reference_us": budget * ref / t["step_p99_us"]})
         if log is not None:
             log(f"  {name}: step median {t['step_median_us']:.0f} us, p99 {t['step_p99_us']:.0f} us")
     return pd.DataFrame(rows)
@@ -173,6 +180,53 @@ def best_realtime(summary, realtime):
     out["next_realtime"] = None if nxt is None else nxt["controller"]
     out["next_realtime_mean_rank"] = math.nan if nxt is None else float(nxt["mean_rank"])
     return out
+
+
+def verdict_by_speed(summary, realtime):
+    """Which controller the real-time verdict names on machines of other speeds.
+
+    A machine's speed is the time it takes for the reference workload (:func:`reference_us`). If a
+    controller's p99 step time scales with it (its ``p99_over_reference`` the same on every machine), the
+    controller is real-time on a machine whose reference time is under ``real_time_up_to_reference_us =
+    budget_us / p99_over_reference``, and the verdict there (:func:`best_realtime`) is the best-ranked
+    controller whose limit is above that machine's reference time. Going from fast machines to slow ones,
+    the verdict moves down the ranking at each limit passed; this lists the ranges. The scaling is an
+    assumption (a controller dominated by Python overhead or by a solver's memory traffic need not scale
+    like the dense linear algebra of the workload), so the ranges are a reading of the measured ratios,
+    not measurements on those machines.
+
+    Parameters
+    ----------
+    summary : DataFrame
+        :func:`~mimo_cmp.evaluation.ranking.ranking_summary` of the comparison (ranked controllers have a
+        ``position``).
+    realtime : DataFrame
+        :func:`realtime_table` (with ``budget_us`` and ``p99_over_reference``).
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per range, fastest machines first: ``controller`` (the verdict), its ``position`` and
+        ``mean_rank``, ``from_reference_us`` and ``to_reference_us`` (the verdict for machines whose reference
+        time is in ``[from, to)``, us; ``to`` of the last row: the slowest machine on which any ranked
+        controller is real-time). Empty if no ranked controller has a finite ratio.
+    """
+    import pandas as pd
+
+    rt = realtime.set_index("controller")
+    ranked = summary[summary["controller"].isin(rt.index) & summary["position"].notna()]
+    rows, lo = [], 0.0
+    for r in ranked.itertuples():
+        ratio = float(rt.loc[r.controller, "p99_over_reference"])
+        if not (math.isfinite(ratio) and ratio > 0):
+            continue
+        cap = float(rt.loc[r.controller, "budget_us"]) / ratio
+        if cap > lo:  # real-time on machines slower than every better-ranked one allows: the verdict there
+            rows.append({"controller": r.controller, "position": int(r.position), "mean_rank": float(r.mean_rank),
+                         "from_reference_us": lo, "to_reference_us": cap})
+            lo = cap
+    return pd.DataFrame(rows, columns=["controller", "position", "mean_rank", "from_reference_us",
+                                       "to_reference_us"])
 
 
 def latency_rows(names, controllers, entries, truth, design, table, *, delay=1):

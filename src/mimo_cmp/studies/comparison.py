@@ -67,7 +67,7 @@ from mimo_cmp.evaluation.bounds import (
 )
 from mimo_cmp.evaluation.plots import plot_heatmap, plot_responses, plot_robustness
 from mimo_cmp.evaluation.ranking import PRIMARY, ranking_summary, winners
-from mimo_cmp.evaluation.realtime import BUDGET_FRACTION, best_realtime, latency_rows, realtime_table
+from mimo_cmp.evaluation.realtime import BUDGET_FRACTION, best_realtime, latency_rows, realtime_table, verdict_by_speed
 from mimo_cmp.evaluation.table import compare, safety_table, with_supervised
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.studies.options import n_jobs, plant_file, positive_int, registered_controllers
@@ -316,6 +316,7 @@ def _realtime(ctx, args, st, controllers, table, summary):
     ctx.write_table("realtime", rt, title=f"Per-step compute time on one run of {timing_entry.name}, us (machine "
                     f"dependent); real-time: p99 under {BUDGET_FRACTION:g} x dt", echo=ctx.verbose)
     best = best_realtime(summary, rt)
+    best = None if best is None else {**best, "by_speed": verdict_by_speed(summary, rt).to_dict("records")}
     ctx.record(realtime={"scenario": timing_entry.name, "budget_fraction_of_dt": BUDGET_FRACTION,
                          "best": best, "not_reproducible": "wall-clock times of this machine"})
     lat = None

@@ -31,6 +31,7 @@ def _realtime_section(realtime, best, latency) -> list:
                   f"sample time ({best['step_p99_us']:.0f} us against {budget:.0f} us, a margin of "
                   f"{best['margin']:.1f}x), position {best['position']} of the ranking (mean rank "
                   f"{best['mean_rank']:.2f}, {best['n_wins']} wins). {lead}{nxt}.", ""]
+        parts += _by_speed(best, realtime)
     load = realtime["load_1min"].iloc[0]
     speed = ""
     if "reference_us" in realtime:
@@ -46,6 +47,25 @@ def _realtime_section(realtime, best, latency) -> list:
                   "(`simulate(..., delay=1)`): ratio of the primary metric with the delay to without it.", "",
                   markdown_table(pivot(latency, "ratio"), floatfmt="{:.3g}")]
     return parts
+
+
+def _by_speed(best, realtime) -> list:
+    """The verdict on other machines (:func:`~mimo_cmp.evaluation.realtime.verdict_by_speed`), in words."""
+    ranges = best.get("by_speed")
+    if not ranges or "reference_us" not in realtime:
+        return []
+    here = float(realtime["reference_us"].median())
+    spans = []
+    for r in ranges:
+        lo, hi = r["from_reference_us"], r["to_reference_us"]
+        span = f"up to {hi:.0f} us" if lo == 0 else f"{lo:.0f}-{hi:.0f} us"
+        mark = " (the verdict here)" if r["controller"] == best["controller"] else ""
+        spans.append(f"{r['controller']} (position {r['position']}) {span} ({hi / here:.2g}x this one's){mark}")
+    return ["On other machines, by the time they take for the reference workload (this one: "
+            f"{here:.0f} us), if every step time scales with it "
+            "(`real_time_up_to_reference_us` below; an assumption, `mimo_cmp.evaluation.realtime.verdict_by_speed`), "
+            "the verdict would be: " + "; ".join(spans) + "; on a slower machine no ranked controller is real-time.",
+            ""]
 
 
 def comparison_markdown(ctx, table, summary, win, bounds_df=None, robust=None, *, realtime=None, best=None,
