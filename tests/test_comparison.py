@@ -16,7 +16,7 @@ from mimo_cmp.evaluation import ranking as R
 from mimo_cmp.evaluation import runs as RUNS
 from mimo_cmp.evaluation import table as T
 from mimo_cmp.plants.params import Plant
-from mimo_cmp.registry import REGISTRY
+from mimo_cmp.registry import REGISTRY, design_head
 from mimo_cmp.units import kpa_to_psi
 
 CHEAP = ["pi_paper_t2", "lqi"]
@@ -173,7 +173,12 @@ def test_time_optimal_bound_is_below_every_controller_on_every_step_scenario(tmp
     """Acceptance: a bound that a controller beats is a wrong bound.
 
     Every registered controller on every step scenario of the default suite, true pressures,
-    against the bounds of the reference file (about 1.5 min, most of it the NMPC).
+    against the bounds of the reference file. The controllers whose steps cost milliseconds (cost
+    class slow or very slow: the converged NMPC, cvxpy) run the first 1.2 s of each step only: a
+    response time is the time after the last sample outside the band, so on a shorter run it can only
+    be shorter (or infinite, still outside at 1.2 s, which is after every bound): beating the bound
+    there is the only way to beat it on the whole run. That is 3.3x less of their time (it was 3 of
+    this test's 3.3 minutes).
     """
     steps = [e for e in S.suite() if e.is_step]
     assert len(steps) == 10
@@ -181,7 +186,17 @@ def test_time_optimal_bound_is_below_every_controller_on_every_step_scenario(tmp
     for b in bounds.values():
         assert b["status"] == "optimal" and b["verified"] and 0 < b["t_opt_s"] < 1.0
         assert b["t_opt_s"] >= b["mass_bound_s"] - 1e-12  # above the rigorous (weak) mass bound
-    table, _, _, _ = T.compare(list(REGISTRY), steps, bounds=bounds)
+    short = 1.2
+    assert max(b["t_opt_s"] for b in bounds.values()) < short
+    controllers, failed = T.design_controllers(list(REGISTRY), design_head(Plant.default()))
+    assert not failed
+    slow = [n for n, c in controllers.items() if c.capabilities.cost in ("slow", "very_slow")]
+    assert "nmpc" in slow and "mpc_cvxpy" in slow and "nmpc_rti" not in slow
+    cut = [dataclasses.replace(e, scenario=dataclasses.replace(e.scenario, duration=short),
+                               segment=(e.segment[0], min(e.segment[1], short))) for e in steps]
+    fast_table = T.compare([n for n in REGISTRY if n not in slow], steps, bounds=bounds)[0]
+    slow_table = T.compare(slow, cut, bounds=bounds)[0]
+    table = pd.concat([fast_table, slow_table], ignore_index=True)
     ran = table[table["n_seeds"] > 0]
     assert len(ran) == len(REGISTRY) * len(steps)  # every controller on every step scenario
     assert ran["ratio_to_t_opt"].notna().all()

@@ -286,6 +286,41 @@ def test_disturbance_hold_is_offset_free_and_leaves_events_alone(dh, default_pla
         RTINMPC(head=dh, hold_min_step=0.0)
 
 
+def test_a_step_holds_every_zones_disturbance_by_default(dh, default_plant):
+    """``hold_scope``: a step of chamber 2 alone holds the disturbance estimate of every zone (``"all"``, the
+    default) or of chamber 2 only (``"stepped"``), for ``disturbance_hold`` s, then releases it over
+    ``disturbance_release`` s; and on the suite's chamber-3 step (the neighbours pre-inflated, the design head's
+    walls 20 % off) holding every zone keeps the neighbours' coupling peak at least 25 % lower (measured: 0.0091
+    against 0.0164 psi; the paper's PI 0.0097)."""
+    from mimo_cmp import scenarios as S
+    from mimo_cmp.evaluation.table import controller_rows
+
+    y0 = psi_to_kpa(np.array([1.0, 1.0, 1.0, 1.0]))
+    r = psi_to_kpa(np.array([1.0, 2.0, 1.0, 1.0]))
+    for scope, held in (("all", [0.0, 0.0, 0.0, 0.0]), ("stepped", [1.0, 0.0, 1.0, 1.0])):
+        c = make("nmpc_rti", dh, hold_scope=scope)
+        assert c.hold_scope == scope and c.hyperparameters()["hold_scope"] == scope
+        c.reset()
+        c.step(y0, y0)  # the first sample, its set pressures those it starts at: nothing held
+        ekf = c._members[0].ekf
+        assert ekf._d_weight is None
+        c.step(y0, r)
+        np.testing.assert_array_equal(ekf._d_weight, held)
+        weights = []
+        for _ in range(int(round((c.disturbance_hold + c.disturbance_release) / c.dt)) + 2):
+            c.step(y0, r)
+            weights.append(np.ones(4) if ekf._d_weight is None else ekf._d_weight.copy())
+        assert np.all(np.diff(np.array(weights), axis=0) >= 0.0)  # released, never held again
+        np.testing.assert_array_equal(weights[-1], np.ones(4))
+    entries = [e for e in S.suite(seed=0) if e.name == "single_c3_1psi"]
+    peaks = {scope: controller_rows("nmpc_rti", make("nmpc_rti", dh, hold_scope=scope), entries, dh,
+                                    default_plant)[0]["single_c3_1psi"]["coupling_peak_psi"]
+             for scope in ("all", "stepped")}
+    assert peaks["all"] < 0.75 * peaks["stepped"], peaks
+    with pytest.raises(ValueError, match="hold_scope"):
+        RTINMPC(head=dh, hold_scope="neighbours")
+
+
 def test_step_runs_its_linear_algebra_on_one_blas_thread(rti):
     """Inside a step the OpenBLAS libraries run one thread for this thread (the condensing and factorisation are
     ~100 x 100: threads cost more than they save, docs/mpc.md); after it the previous setting is back."""

@@ -59,12 +59,15 @@ Disturbance hold after a set-point change
 With the input (valve offset) disturbance model, the design head's model error during a fast
 step is read as a valve offset, which then has to unwind. For ``disturbance_hold`` seconds
 after the set pressure of a zone changes (at the first sample: a set pressure away from the
-start), the estimator does not correct that zone's disturbance (its Kalman gain rows are not
-applied, the covariance follows the gain used, Joseph form); the states, and the other zones'
-disturbances, are corrected as usual, and after the hold (and a linear ``disturbance_release``)
-the filter is the plain EKF again: offset-free as before, and at a constant set point (every
-disturbance event) the commands are bit-identical to those without a hold. That lets the
-disturbance estimate be faster (:data:`RTI_KF_Q_D`) without the steps paying for it. Measured in
+start), the estimator does not correct the disturbance (its Kalman gain rows are not applied, the
+covariance follows the gain used, Joseph form) of every zone (``hold_scope = "all"``, the default)
+or of the stepped zones only (``"stepped"``); the states are corrected as usual, and after the hold
+(and a linear ``disturbance_release``) the filter is the plain EKF again: offset-free as before,
+and at a constant set point (every disturbance event) the commands are bit-identical to those
+without a hold. That lets the disturbance estimate be faster (:data:`RTI_KF_Q_D`) without the steps
+paying for it. Every zone by default, because a step in one zone moves its neighbours through the
+walls, and the design head's error in that coupling (its walls +20 %) is a transient of the
+neighbours, not a valve offset of theirs: read as one, it has to unwind as well. Measured in
 ``docs/mpc.md``.
 
 Failure handling as in the other MPCs: a QP that DAQP does not solve (after a cold retry
@@ -105,7 +108,7 @@ from mimo_cmp.controllers.mpc.nmpc import (
 from mimo_cmp.plants.linear import LinearModel
 from mimo_cmp.plants.params import HeadParams, Plant
 
-__all__ = ["DEFAULT_DAQP_SETTINGS", "DEFAULT_DISTURBANCE_HOLD", "DEFAULT_DISTURBANCE_RELEASE", "RTINMPC", "RTIStepInfo",
+__all__ = ["DEFAULT_DAQP_SETTINGS", "DEFAULT_DISTURBANCE_HOLD", "DEFAULT_DISTURBANCE_RELEASE", "HOLD_SCOPES", "RTINMPC", "RTIStepInfo",
            "RTI_KF_Q_D"]
 
 N_U = 4
@@ -120,6 +123,9 @@ _CHECK_TOL = 1e-2
 #: default :attr:`RTINMPC.disturbance_hold` and :attr:`RTINMPC.disturbance_release`, s (``docs/mpc.md``: why)
 DEFAULT_DISTURBANCE_HOLD = 0.2
 DEFAULT_DISTURBANCE_RELEASE = 0.1
+#: which zones' disturbance estimates a set-point step holds (:attr:`RTINMPC.hold_scope`): every zone's, or the
+#: stepped zones' only; the default first (``docs/mpc.md``: why)
+HOLD_SCOPES = ("all", "stepped")
 #: default :attr:`RTINMPC.hold_min_step`, kPa (0.4 psi): a zone's set-point step at least this large starts a hold;
 #: smaller steps, and the 0.125 psi stairs of a ramped recipe, do not (their transients are short, and a hold would
 #: only delay the correction of the model error)
@@ -195,10 +201,14 @@ class RTINMPC(LoopedController):
         The filter's process noise of the chamber pressures, per sample (default
         :data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_P`).
     disturbance_hold : float, s
-        After the set pressure of a zone changes, that zone's disturbance estimate is held (its
-        Kalman correction not applied; the states are still corrected) for this long, so that the
+        After the set pressure of a zone changes, the disturbance estimates of :attr:`hold_scope` are held
+        (their Kalman correction not applied; the states are still corrected) for this long, so that the
         model error of a fast transient is not read as a disturbance (default
         :data:`DEFAULT_DISTURBANCE_HOLD`; 0: never held, the plain EKF, ``disturbance_release`` unused).
+    hold_scope : {"all", "stepped"}
+        Whose disturbance estimate a step holds: every zone's (default; the neighbours' transient through
+        the walls is model error too) or only the stepped zones'. Each zone's hold and release are timed from
+        the last step of any zone (``"all"``) or of that zone (``"stepped"``).
     disturbance_release : float, s
         After the hold, the correction's weight rises linearly from 0 to 1 over this long
         (default :data:`DEFAULT_DISTURBANCE_RELEASE`).
@@ -219,11 +229,13 @@ class RTINMPC(LoopedController):
     capabilities = Capabilities(batched=False, settings=DRIVER_SETTINGS, cost="moderate")
 
     def __init__(self, *, head=None, horizon=20, kf_q_p=NMPC_KF_Q_P, disturbance_hold=DEFAULT_DISTURBANCE_HOLD,
-                 disturbance_release=DEFAULT_DISTURBANCE_RELEASE, hold_min_step=DEFAULT_HOLD_MIN_STEP, n_substeps=1, smooth_flow=DEFAULT_SMOOTH_FLOW,
+                 disturbance_release=DEFAULT_DISTURBANCE_RELEASE, hold_scope=HOLD_SCOPES[0],
+                 hold_min_step=DEFAULT_HOLD_MIN_STEP, n_substeps=1, smooth_flow=DEFAULT_SMOOTH_FLOW,
                  solver_settings=None, dt=0.01, u_min=0.0, u_max=10.0, **settings):
         super().__init__(dt=dt, u_min=u_min, u_max=u_max)
         self.disturbance_hold = validation.nonnegative("disturbance_hold", disturbance_hold, unit="s")
         self.disturbance_release = validation.nonnegative("disturbance_release", disturbance_release, unit="s")
+        self.hold_scope = validation.choice("hold_scope", hold_scope, HOLD_SCOPES)
         self.hold_min_step = validation.positive("hold_min_step", hold_min_step, unit="kPa")
         unknown = set(settings) - set(MPCSettings.__dataclass_fields__)
         if unknown:
@@ -262,7 +274,7 @@ class RTINMPC(LoopedController):
     def hyperparameters(self):
         return {"head": self.head, "horizon": self.settings.horizon, "kf_q_p": self.kf_q_p,
                 "disturbance_hold": self.disturbance_hold, "disturbance_release": self.disturbance_release,
-                "hold_min_step": self.hold_min_step,
+                "hold_scope": self.hold_scope, "hold_min_step": self.hold_min_step,
                 "n_substeps": self.n_substeps,
                 "smooth_flow": self.smooth_flow, "solver_settings": dict(self.solver_settings), "dt": self.dt,
                 "u_min": self.u_min, "u_max": self.u_max,
@@ -275,7 +287,7 @@ class RTINMPC(LoopedController):
                 "prediction": self.model.describe(), "qp": "DAQP on the least-distance form (LAPACK factorisation)",
                 "estimator": "extended Kalman filter, disturbance model " + self.settings.disturbance,
                 "disturbance_hold": {"hold_s": self.disturbance_hold, "release_s": self.disturbance_release,
-                                     "min_step_kpa": self.hold_min_step},
+                                     "scope": self.hold_scope, "min_step_kpa": self.hold_min_step},
                 "sensitivities": self._eval.describe(), "estimator_sensitivities": self.model.evaluator(1).describe(),
                 "estimator_prediction": self.model.filter_step().describe(),
                 "blas": "one thread per step (OpenBLAS thread-local setting)" if self._blas.active else
@@ -621,8 +633,9 @@ class RTINMPC(LoopedController):
 
     def _disturbance_weight(self, m, r_adm, same=False):
         """Weight of each zone's disturbance correction this sample: 0 for :attr:`disturbance_hold` s after the
-        zone's set pressure steps by :attr:`hold_min_step` or more, then rising linearly to 1 over
-        :attr:`disturbance_release` s. ``same``: the set pressures are the last sample's (no zone changes)."""
+        zone's set pressure (:attr:`hold_scope` ``"stepped"``) or any zone's (``"all"``) steps by
+        :attr:`hold_min_step` or more, then rising linearly to 1 over :attr:`disturbance_release` s.
+        ``same``: the set pressures are the last sample's (no zone changes)."""
         if self.disturbance_hold == 0.0:  # no hold, no release: the plain EKF
             return 1.0
         if same and m.settled:  # no change, and every zone past its release (by more than a sample): weight 1
@@ -633,6 +646,8 @@ class RTINMPC(LoopedController):
         else:
             changed = np.abs(r_adm - m.r_last) >= self.hold_min_step
         m.r_last = r_adm.copy()
+        if self.hold_scope == "all" and changed.any():
+            changed[:] = True  # a step anywhere: every zone's transient is the design head's model error
         m.since_change[changed] = 0.0
         t = m.since_change.copy()
         m.since_change += self.dt
