@@ -321,6 +321,67 @@ def test_a_step_holds_every_zones_disturbance_by_default(dh, default_plant):
         RTINMPC(head=dh, hold_scope="neighbours")
 
 
+def test_delay_compensation_predicts_through_the_pending_commands(dh):
+    """``delay``: the estimator is told the command that reaches the valves (the one computed ``delay`` samples
+    earlier), the problem starts from the estimator's prediction carried ``delay`` samples ahead through the
+    pending commands, and ``Psi`` is that state's Jacobian (against central differences, 1e-5 relative)."""
+    c = make("nmpc_rti", dh, delay=2)
+    assert c.delay == 2 and c.hyperparameters()["delay"] == 2
+    y0 = psi_to_kpa(np.array([1.0, 1.0, 1.0, 1.0]))
+    r = psi_to_kpa(np.array([1.5, 1.0, 1.2, 1.0]))
+    c.reset()
+    computed = [c.step(y0, r) for _ in range(4)]
+    m = c._members[0]
+    # the valves got the command of two samples before; the two since are still on their way
+    np.testing.assert_array_equal(m.ekf._u_last, computed[1])
+    assert [p.tolist() for p in m.pending] == [computed[2].tolist(), computed[3].tolist()]
+    ev = c.model.evaluator(1)
+    x, d = m.ekf.x_prior, m.ekf.d_prior
+    for u in m.pending:
+        x = ev.evaluate(x[None, :], c.model.command(u, d)[None, :])[0][0]
+    ahead, Psi = c._ahead(m)
+    np.testing.assert_array_equal(ahead, x)
+    np.testing.assert_array_equal(m.Xb[0], ahead)  # the trajectory the preparation linearised along
+    nz = c._nx + 4
+    fd = np.empty((nz, nz))
+    z0 = np.concatenate([m.ekf.x_prior, m.ekf.d_prior])
+    for i in range(nz):
+        h = 1e-6 * max(1.0, abs(z0[i]))
+        zs = []
+        for sign in (1.0, -1.0):
+            z = z0.copy()
+            z[i] += sign * h
+            m.ekf.x_prior, m.ekf.d_prior = z[:c._nx], z[c._nx:]  # the prediction [x; d], moved in entry i
+            zs.append(np.concatenate([c._ahead(m)[0], m.ekf.d_prior]))
+        fd[:, i] = (zs[0] - zs[1]) / (2 * h)
+    np.testing.assert_allclose(Psi, fd, rtol=1e-5, atol=1e-7 * np.abs(fd).max())
+    for bad in (-1, 1.5, True, "1"):
+        with pytest.raises((TypeError, ValueError), match="delay"):
+            RTINMPC(head=dh, delay=bad)
+
+
+def test_delay_compensation_keeps_the_fast_chamber_settling_under_one_sample_of_delay(dh, default_plant):
+    """One sample of computation delay (``simulate(..., delay=1)``) on the suite's chamber-4 step and 2 psi
+    all-zone step: uncompensated, the real-time NMPC cycles on chamber 4 (never inside 0.02 psi: inf) and
+    slows at 2 psi (0.55 s against 0.42 s); told the delay (``delay=1``) it settles within 0.06 s of its
+    delay-free response (measured 0.17 against 0.12 s and 0.42 against 0.42 s)."""
+    from mimo_cmp import scenarios as S
+    from mimo_cmp.evaluation.table import controller_rows
+
+    entries = [e for e in S.suite(seed=0) if e.name in ("single_c4_1psi", "uniform_2psi")]
+
+    def times(ctrl, delay):
+        rows = controller_rows("nmpc_rti", ctrl, entries, dh, default_plant, delay=delay)[0]
+        return np.array([rows[e.name]["response_time_s"] for e in entries])
+
+    free = times(make("nmpc_rti", dh), 0)
+    late = times(make("nmpc_rti", dh), 1)
+    told = times(make("nmpc_rti", dh, delay=1), 1)
+    assert np.all(np.isfinite(free)) and np.all(told <= free + 0.06), (free, told)
+    assert not np.isfinite(late[0]) or late[0] > told[0] + 0.5, late
+    assert late[1] > told[1] + 0.05, (late, told)
+
+
 def test_step_runs_its_linear_algebra_on_one_blas_thread(rti):
     """Inside a step the OpenBLAS libraries run one thread for this thread (the condensing and factorisation are
     ~100 x 100: threads cost more than they save, docs/mpc.md); after it the previous setting is back."""

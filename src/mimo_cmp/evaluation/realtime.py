@@ -18,7 +18,8 @@ verdict itself stays in microseconds: the head's sample time is). :func:`verdict
 the verdict on a slower or faster machine: the reference workload's time up to which each controller
 stays real-time, and which controller the verdict names over which range of it. :func:`latency_rows` shows what one sample
 of computation delay (:func:`~mimo_cmp.sim.simulator.simulate`'s ``delay``) does to chosen
-controllers.
+controllers, and beside a controller that can be told the delay (the real-time NMPC's ``delay``), what it does
+when told.
 """
 
 from __future__ import annotations
@@ -33,8 +34,8 @@ from mimo_cmp.evaluation.ranking import PRIMARY
 from mimo_cmp.evaluation.table import controller_rows, told, wall_limit_needed
 from mimo_cmp.sim.simulator import simulate
 
-__all__ = ["BUDGET_FRACTION", "step_times", "reference_us", "realtime_table", "best_realtime", "verdict_by_speed",
-           "latency_rows"]
+__all__ = ["BUDGET_FRACTION", "TOLD_DELAY_SUFFIX", "step_times", "reference_us", "realtime_table", "best_realtime",
+           "verdict_by_speed", "latency_rows"]
 
 #: a controller is real-time when its p99 step time is under this fraction of the sample time
 BUDGET_FRACTION = 0.5
@@ -229,7 +230,11 @@ def verdict_by_speed(summary, realtime):
                                        "to_reference_us"])
 
 
-def latency_rows(names, controllers, entries, truth, design, table, *, delay=1):
+#: suffix of the rows of :func:`latency_rows` whose controller was told the delay (its ``delay`` hyperparameter)
+TOLD_DELAY_SUFFIX = ", told the delay"
+
+
+def latency_rows(names, controllers, entries, truth, design, table, *, delay=1, compensate=True):
     """Each controller's primary metric with ``delay`` samples of computation delay against none.
 
     Parameters
@@ -243,6 +248,10 @@ def latency_rows(names, controllers, entries, truth, design, table, *, delay=1):
         The comparison table (the delay-free rows).
     delay : int
         Samples of delay.
+    compensate : bool
+        For a controller that can compensate a known delay (a ``delay`` hyperparameter: the real-time
+        NMPC), also rows of it told the delay (:func:`mimo_cmp.registry.rebuild` with ``delay=``), named
+        with :data:`TOLD_DELAY_SUFFIX`.
 
     Returns
     -------
@@ -252,15 +261,21 @@ def latency_rows(names, controllers, entries, truth, design, table, *, delay=1):
     """
     import pandas as pd
 
+    from mimo_cmp.registry import rebuild
+
     base = table.set_index(["controller", "scenario"])
     rows = []
-    for name in names:
-        delayed, _, _ = controller_rows(name, controllers[name], entries, design, truth, delay=delay)
+    runs = [(name, name, controllers[name]) for name in names]
+    if compensate:
+        runs += [(name + TOLD_DELAY_SUFFIX, name, rebuild(name, controllers[name], design, delay=delay))
+                 for name in names if "delay" in controllers[name].hyperparameters()]
+    for label, name, ctrl in runs:
+        delayed, _, _ = controller_rows(name, ctrl, entries, design, truth, delay=delay)
         for e in entries:
             col = PRIMARY[e.kind]
             v0 = float(base.loc[(name, e.name), col])
             v1 = float(delayed[e.name][col])
-            rows.append({"controller": name, "scenario": e.name, "primary_metric": col, "no_delay": v0,
+            rows.append({"controller": label, "scenario": e.name, "primary_metric": col, "no_delay": v0,
                          f"delay_{delay}": v1, "ratio": v1 / v0 if v0 > 0 else math.nan,
                          f"coupling_peak_psi_delay_{delay}": delayed[e.name]["coupling_peak_psi"],
                          f"dp_excess_peak_psi_delay_{delay}": delayed[e.name]["dp_excess_peak_psi"],

@@ -44,7 +44,10 @@ def _realtime_section(realtime, best, latency) -> list:
     if latency is not None:
         parts += ["### One sample of computation delay", "",
                   "The same scenarios with the command applied one sample (10 ms) after it was computed "
-                  "(`simulate(..., delay=1)`): ratio of the primary metric with the delay to without it.", "",
+                  "(`simulate(..., delay=1)`): ratio of the primary metric with the delay to without it. A row "
+                  "ending in \"told the delay\" is the controller compensating it (its `delay` hyperparameter: the "
+                  "real-time NMPC then predicts through the commands on their way), against its own delay-free "
+                  "row.", "",
                   markdown_table(pivot(latency, "ratio"), floatfmt="{:.3g}")]
     return parts
 

@@ -70,6 +70,18 @@ walls, and the design head's error in that coupling (its walls +20 %) is a trans
 neighbours, not a valve offset of theirs: read as one, it has to unwind as well. Measured in
 ``docs/mpc.md``.
 
+Computation delay
+-----------------
+A head may apply each command only at the next sample tick (``delay = 1``; the simulator's
+``simulate(..., delay=...)``): the command computed at ``k`` then acts from ``k + delay`` on, and the
+commands of the samples in between are already on their way. With ``delay`` set, the controller keeps
+those pending commands, gives the estimator the command actually applied over each sample (not the one
+just computed), and starts the problem from the state ``delay`` samples ahead: the preparation
+propagates the estimator's prediction through the pending commands (one compiled stage each) and keeps
+the product ``Psi`` of their Jacobians, and the feedback phase maps the estimate's correction through
+it (``Psi [dx; dd]``, one product), so the feedback phase costs the same. Uncompensated, one sample of
+delay makes the real-time NMPC cycle on the fast chamber 4 (``docs/mpc.md``).
+
 Failure handling as in the other MPCs: a QP that DAQP does not solve (after a cold retry
 when the warm start was refused) or a plan that breaks a hard limit falls back to the
 previous plan shifted by one sample, then hold; ``info.status`` and ``info.fallback`` say
@@ -79,6 +91,7 @@ so. The estimator keeps running.
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass
 from types import SimpleNamespace
 
@@ -165,11 +178,12 @@ class RTIStepInfo(LoopedStepInfo):
 class _Member:
     """Per-run state: estimator, linearisation trajectory, prepared QP, last plan, warm start."""
 
-    __slots__ = ("M", "St", "Ub", "Xb", "age", "ekf", "last_qp", "plan", "prep", "r_adm", "r_key", "r_last",
-                 "sense", "settled", "since_change", "slack", "t_feedback", "t_prep", "u_prev")
+    __slots__ = ("M", "Psi", "St", "Ub", "Xb", "age", "ekf", "last_qp", "pending", "plan", "prep", "r_adm", "r_key",
+                 "r_last", "sense", "settled", "since_change", "slack", "t_feedback", "t_prep", "u_prev")
 
     def __init__(self):
         self.plan, self.age, self.sense, self.prep, self.slack = None, 0, None, None, np.nan
+        self.pending, self.Psi = None, None  # commands computed but not yet applied (delay); their sensitivity
         self.r_last, self.since_change = None, np.full(N_U, np.inf)
         self.r_key, self.r_adm, self.settled = None, None, False  # the last set pressures (bytes), their targets
         self.St = self.M = self.last_qp = None
@@ -215,6 +229,12 @@ class RTINMPC(LoopedController):
     hold_min_step : float, kPa
         Smallest change of a zone's set pressure (from one sample to the next; at the first sample:
         from the start pressure) that starts a hold (default :data:`DEFAULT_HOLD_MIN_STEP`, 0.4 psi).
+    delay : int, samples
+        Computation delay to compensate: the command computed at sample ``k`` reaches the valves at
+        ``k + delay`` (a head that applies each command at the next sample tick: 1; the simulator's
+        ``simulate(..., delay=...)``). The estimator is then told the commands actually applied, and the
+        problem starts from the state predicted ``delay`` samples ahead through the commands already sent
+        (module docstring). Default 0: applied at once (the scheme as before, bit for bit).
     n_substeps : int
         RK4 steps per sample in the prediction.
     smooth_flow : float or None, cm^3/s
@@ -230,9 +250,10 @@ class RTINMPC(LoopedController):
 
     def __init__(self, *, head=None, horizon=20, kf_q_p=NMPC_KF_Q_P, disturbance_hold=DEFAULT_DISTURBANCE_HOLD,
                  disturbance_release=DEFAULT_DISTURBANCE_RELEASE, hold_scope=HOLD_SCOPES[0],
-                 hold_min_step=DEFAULT_HOLD_MIN_STEP, n_substeps=1, smooth_flow=DEFAULT_SMOOTH_FLOW,
+                 hold_min_step=DEFAULT_HOLD_MIN_STEP, delay=0, n_substeps=1, smooth_flow=DEFAULT_SMOOTH_FLOW,
                  solver_settings=None, dt=0.01, u_min=0.0, u_max=10.0, **settings):
         super().__init__(dt=dt, u_min=u_min, u_max=u_max)
+        self.delay = validation.nonnegative_int("delay", delay)
         self.disturbance_hold = validation.nonnegative("disturbance_hold", disturbance_hold, unit="s")
         self.disturbance_release = validation.nonnegative("disturbance_release", disturbance_release, unit="s")
         self.hold_scope = validation.choice("hold_scope", hold_scope, HOLD_SCOPES)
@@ -274,7 +295,7 @@ class RTINMPC(LoopedController):
     def hyperparameters(self):
         return {"head": self.head, "horizon": self.settings.horizon, "kf_q_p": self.kf_q_p,
                 "disturbance_hold": self.disturbance_hold, "disturbance_release": self.disturbance_release,
-                "hold_scope": self.hold_scope, "hold_min_step": self.hold_min_step,
+                "hold_scope": self.hold_scope, "hold_min_step": self.hold_min_step, "delay": self.delay,
                 "n_substeps": self.n_substeps,
                 "smooth_flow": self.smooth_flow, "solver_settings": dict(self.solver_settings), "dt": self.dt,
                 "u_min": self.u_min, "u_max": self.u_max,
@@ -405,6 +426,8 @@ class RTINMPC(LoopedController):
         t0 = time.perf_counter()
         m.ekf = self._new_filter()
         m.ekf.start(y0, u0)
+        if self.delay:  # what the valves get over the first samples: the start command (as the simulator does)
+            m.pending = deque(np.array(u0, dtype=float) for _ in range(self.delay))
         N = self._N
         m.Xb = np.tile(m.ekf.x_prior, (N + 1, 1))
         m.Ub = np.tile(u0, (N, 1))
@@ -439,7 +462,7 @@ class RTINMPC(LoopedController):
         except (np.linalg.LinAlgError, FloatingPointError, ValueError):
             ok = False
         if not ok:
-            m.prep, m.sense = None, None
+            m.prep, m.sense, m.Psi = None, None, None
             m.Xb = np.tile(m.ekf.x_prior, (self._N + 1, 1))
             m.Ub = np.tile(m.u_prev, (self._N, 1))
 
@@ -450,7 +473,10 @@ class RTINMPC(LoopedController):
         pm = self.model
         ekf = m.ekf
         Xb, Ub = m.Xb, m.Ub
-        Xb[0] = ekf.x_prior
+        if self.delay:
+            Xb[0], m.Psi = self._ahead(m)
+        else:
+            Xb[0] = ekf.x_prior
         db = ekf.d_prior
         Fx, A, B = self._eval.evaluate(Xb[:N], Ub + db if pm.disturbance == "input" else Ub)
         # condensed sensitivities, transposed: X_j - Xb_j = St[j]' [dx0; dd; 1; U] (multiple-shooting gaps included)
@@ -541,6 +567,24 @@ class RTINMPC(LoopedController):
         m.prep = {"M": M, "c0": np.ascontiguousarray(out[:, 0]), "Cp": np.ascontiguousarray(out[:, 1:]),
                   "RUi": RUi, "RUi4": np.ascontiguousarray(RUi[:N_U]), "split": (i1, i2)}
 
+    def _ahead(self, m):
+        """The state :attr:`delay` samples after the estimator's prediction, through the pending commands, and
+        ``Psi`` ((nx + 4) x (nx + 4)): its sensitivity to the prediction ``[x; d]`` (the disturbance held)."""
+        pm = self.model
+        nx, nz = self._nx, self._nx + N_U
+        x, d = m.ekf.x_prior, m.ekf.d_prior
+        ev = pm.evaluator(1)
+        Psi = np.eye(nz)
+        Az = np.eye(nz)
+        for u in m.pending:
+            xn, A, B = ev.evaluate(x[None, :], pm.command(u, d)[None, :])
+            Az[:nx, :nx] = A[0]
+            if pm.disturbance == "input":
+                Az[:nx, nx:] = B[0]
+            Psi = Az @ Psi
+            x = xn[0]
+        return x, Psi
+
     # --- one sample ----------------------------------------------------------------------
     def _solve_ldp(self, m, du, dl):
         """DAQP on the prepared least-distance problem, warm-started; ``(w, lam, status, iterations)``."""
@@ -579,6 +623,8 @@ class RTINMPC(LoopedController):
         # the gain was computed in the preparation; the estimate made physical
         x_hat, d_hat = ekf.correct(y, disturbance_weight=weight)
         xi = np.concatenate([x_hat - x_prior, d_hat - d_prior])
+        if self.delay and m.Psi is not None:  # the correction carried to the problem's first state, delay ahead
+            xi = m.Psi @ xi
         if prep is None:  # the preparation failed (see _prepare_safely): no QP this sample
             wsol, lam, status, iters, vU = None, None, "error", 0, None
         else:
@@ -624,7 +670,11 @@ class RTINMPC(LoopedController):
             m.sense = None
             m.Xb = np.vstack([m.Xb[1:], m.Xb[-1:]])
             m.Ub = np.vstack([m.Ub[1:], m.Ub[-1:]])
-        ekf.predict(u)
+        if self.delay:  # the valves get the oldest pending command this sample; u joins the queue
+            m.pending.append(u)
+            ekf.predict(m.pending.popleft())
+        else:
+            ekf.predict(u)
         m.u_prev = u
         self._prepare_safely(m)
         t2 = time.perf_counter()
