@@ -39,6 +39,11 @@ Every step, per batch member:
    target pressures rounded to :data:`TERMINAL_GRID_KPA`.
 6. Checks and fallback as the fixed MPC (shifted previous plan, then hold).
 
+With a computation delay of ``delay`` samples (the command computed at ``k`` reaches the valves at
+``k + delay``), the estimate is moved on by the command the valves actually got, and the nominal
+prediction starts ``delay`` samples ahead, through the commands already sent (as the real-time
+NMPC's ``delay``); ``delay = 0``, the default, is the step above.
+
 The prediction functions are CasADi functions of :func:`mimo_cmp.plants.head.dynamics`
 (the simulator's equations), compiled to C by :func:`mimo_cmp.codegen.compile_function`
 (CasADi's VM without a compiler; :meth:`LTVMPC.design_info` records which).
@@ -47,7 +52,7 @@ The prediction functions are CasADi functions of :func:`mimo_cmp.plants.head.dyn
 from __future__ import annotations
 
 import time
-from collections import Counter
+from collections import Counter, deque
 
 import numpy as np
 import scipy.linalg
@@ -538,10 +543,11 @@ class LTVSparse:
 class _Member:
     """Per-run state: estimate, disturbance, last command, last plan, QP, solver instance."""
 
-    __slots__ = ("x", "d", "u_prev", "plan", "plan_age", "backend", "qp", "pred", "AB", "P", "ready")
+    __slots__ = ("x", "d", "u_prev", "plan", "plan_age", "backend", "qp", "pred", "AB", "P", "ready", "pending")
 
     def __init__(self):
         self.x = self.d = self.u_prev = self.plan = self.pred = self.AB = self.P = None
+        self.pending = None  # commands computed but not yet applied (delay)
         self.plan_age = 0
         self.backend = self.qp = None
         self.ready = False
@@ -594,6 +600,11 @@ class LTVMPC(LoopedController):
         compiler or with ``MIMO_CMP_NO_COMPILE=1``; the same numbers).
     safe_command : {"hold"} or (4,) array_like, V
         Command when the solver failed and the previous plan is used up.
+    delay : int, samples
+        Computation delay to compensate: the command computed at sample ``k`` reaches the valves at
+        ``k + delay`` (the simulator's ``simulate(..., delay=...)``). The estimate is then moved on by the
+        command the valves actually got, and the prediction starts ``delay`` samples ahead, through the
+        commands already sent. Default 0: applied at once (as before, bit for bit).
     horizon, q_y, r_u, r_du, du_max, p_max, dp_max, slack_weight, slack_quad, terminal :
         As :class:`~mimo_cmp.controllers.mpc.MPCSettings` (kPa, V per sample).
     dt : float, s
@@ -604,9 +615,11 @@ class LTVMPC(LoopedController):
 
     def __init__(self, *, head=None, backend="daqp", solver_settings=None, qp_form=None, linearization="current",
                  relinearize_tol=1e-3, disturbance_filter=0.4, n_substeps=2, smooth_flow=DEFAULT_SMOOTH_FLOW,
-                 compile=True, safe_command="hold", dt=0.01, u_min=0.0, u_max=10.0, **settings):
+                 compile=True, safe_command="hold", delay=0, dt=0.01, u_min=0.0, u_max=10.0, **settings):
         super().__init__(dt=dt, u_min=u_min, u_max=u_max)
         from mimo_cmp.controllers.mpc.controller import make_backend
+
+        self.delay = validation.nonnegative_int("delay", delay)
 
         unknown = set(settings) - set(USED_SETTINGS)
         if unknown:
@@ -663,7 +676,8 @@ class LTVMPC(LoopedController):
                 "relinearize_tol": self.relinearize_tol, "disturbance_filter": self.disturbance_filter,
                 "n_substeps": self.n_substeps, "smooth_flow": self.smooth_flow, "compile": self.compile,
                 "safe_command": self.safe_command if isinstance(self.safe_command, str) else
-                self.safe_command.tolist(), "dt": self.dt, "u_min": self.u_min, "u_max": self.u_max,
+                self.safe_command.tolist(), "delay": self.delay, "dt": self.dt, "u_min": self.u_min,
+                "u_max": self.u_max,
                 **{k: s[k] for k in USED_SETTINGS}}
 
     def design_info(self) -> dict:
@@ -718,8 +732,21 @@ class LTVMPC(LoopedController):
         m.backend = make_backend(self.backend_name, self.solver_settings)
         form = LTVSparse if self.qp_form == "sparse" else LTVCondensed
         m.qp = form(self.settings, _head.NX, u_min=self.u_min, u_max=self.u_max)
-        m.pred = self._pred.advance(m.x, u0, 0.0, np.tile(u0, (self.settings.horizon, 1)))
+        if self.delay:  # what the valves get over the first samples: the start command (as the simulator does)
+            m.pending = deque(np.array(u0, dtype=float) for _ in range(self.delay))
+            m.pred = self._ahead(m, np.tile(u0, (self.settings.horizon, 1)))
+        else:
+            m.pred = self._pred.advance(m.x, u0, 0.0, np.tile(u0, (self.settings.horizon, 1)))
         return m
+
+    def _ahead(self, m, U):
+        """The prediction (``advance``'s ``X, A, B``) from the estimate ``m.x`` carried through the pending commands
+        (:attr:`delay` samples ahead), under the nominal commands ``U``."""
+        x = m.x
+        pending = list(m.pending)
+        for u in pending[:-1]:
+            x = self._pred.point(x, u)[0]
+        return self._pred.advance(x, pending[-1], 1.0, U)
 
     # --- pieces ----------------------------------------------------------------------
     def _equilibrium(self, p):
@@ -801,7 +828,8 @@ class LTVMPC(LoopedController):
         X, A, B = m.pred  # the prediction from the estimate x (computed at the end of the previous step)
         Ubar = self._nominal(m, m.u_prev)
         a = self.disturbance_filter
-        m.d = (1.0 - a) * m.d + a * (y - X[0, :N_U])
+        # the model's pressures now: the prediction's first state, or with a delay the estimate itself
+        m.d = (1.0 - a) * m.d + a * (y - (m.x if self.delay else X[0])[:N_U])
         ys, us, clipped = self._target(r, m.d)
         clipped = clipped and float(np.max(np.abs(ys - r))) > _CLIP_TOL_KPA
         p_s = ys - m.d  # model pressures of the target
@@ -842,8 +870,13 @@ class LTVMPC(LoopedController):
             self.counters["fallback"] += 1
         self.counters[status] += 1
         m.u_prev = u
-        # the estimate moved on by the command applied, and the next step's prediction, in one call
-        m.pred = self._pred.advance(X[0], u, 1.0, self._nominal(m, u))
+        if self.delay:  # the valves get the oldest pending command this sample; u joins the queue
+            m.pending.append(u)
+            m.x = self._pred.point(m.x, m.pending.popleft())[0]
+            m.pred = self._ahead(m, self._nominal(m, u))
+        else:
+            # the estimate moved on by the command applied, and the next step's prediction, in one call
+            m.pred = self._pred.advance(X[0], u, 1.0, self._nominal(m, u))
         return MemberStep(u, status, fallback, res.iterations, res.solve_time, slack, clipped)
 
     def _valid_plan(self, z, u_prev, qp):
