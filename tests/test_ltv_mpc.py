@@ -226,13 +226,11 @@ def test_relinearised_mpc_meets_the_coupling_and_speed_targets(dh, default_plant
     assert not res.fallback.any()
 
 
-def test_delay_compensation_of_the_relinearised_mpc(dh, default_plant):
+def test_delay_compensation_of_the_relinearised_mpc(dh, delay_response_times):
     """``LTVMPC(delay=1)`` under one sample of computation delay: the estimate moves on by the command the valves
     got and the prediction starts one sample ahead (against the compiled step, 1e-12 kPa / cm^3); on the
     suite's chamber-4 and 0.5 psi steps it is within 0.03 s of its delay-free response where, not told, it is
     0.07 and 0.11 s slower (measured 0.12 / 0.13 s free, 0.19 / 0.24 s not told, 0.13 / 0.14 s told)."""
-    from mimo_cmp.evaluation.table import controller_rows
-
     c = make("mpc_ltv_daqp", dh, delay=1)
     assert c.delay == 1 and c.hyperparameters()["delay"] == 1
     y0 = psi_to_kpa(np.full(4, 1.0))
@@ -242,15 +240,7 @@ def test_delay_compensation_of_the_relinearised_mpc(dh, default_plant):
     assert [p.tolist() for p in m.pending] == [computed[-1].tolist()]  # computed, not yet applied
     X = m.pred[0]
     np.testing.assert_allclose(X[0], c._pred.point(m.x, m.pending[0])[0], rtol=0, atol=1e-12)
-    entries = [e for e in suite(seed=0) if e.name in ("single_c4_1psi", "uniform_0.5psi")]
-
-    def times(ctrl, delay):
-        rows = controller_rows("mpc_ltv_daqp", ctrl, entries, dh, default_plant, delay=delay)[0]
-        return np.array([rows[e.name]["response_time_s"] for e in entries])
-
-    free = times(make("mpc_ltv_daqp", dh), 0)
-    late = times(make("mpc_ltv_daqp", dh), 1)
-    told = times(make("mpc_ltv_daqp", dh, delay=1), 1)
+    free, late, told = delay_response_times("mpc_ltv_daqp", dh, ("single_c4_1psi", "uniform_0.5psi"))
     assert np.all(told <= free + 0.03) and np.all(late >= told + 0.05), (free, late, told)
     for bad in (-1, 0.5, True):
         with pytest.raises((TypeError, ValueError), match="delay"):

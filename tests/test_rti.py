@@ -360,23 +360,12 @@ def test_delay_compensation_predicts_through_the_pending_commands(dh):
             RTINMPC(head=dh, delay=bad)
 
 
-def test_delay_compensation_keeps_the_fast_chamber_settling_under_one_sample_of_delay(dh, default_plant):
+def test_delay_compensation_keeps_the_fast_chamber_settling_under_one_sample_of_delay(dh, delay_response_times):
     """One sample of computation delay (``simulate(..., delay=1)``) on the suite's chamber-4 step and 2 psi
     all-zone step: uncompensated, the real-time NMPC cycles on chamber 4 (never inside 0.02 psi: inf) and
     slows at 2 psi (0.55 s against 0.42 s); told the delay (``delay=1``) it settles within 0.06 s of its
     delay-free response (measured 0.17 against 0.12 s and 0.42 against 0.42 s)."""
-    from mimo_cmp import scenarios as S
-    from mimo_cmp.evaluation.table import controller_rows
-
-    entries = [e for e in S.suite(seed=0) if e.name in ("single_c4_1psi", "uniform_2psi")]
-
-    def times(ctrl, delay):
-        rows = controller_rows("nmpc_rti", ctrl, entries, dh, default_plant, delay=delay)[0]
-        return np.array([rows[e.name]["response_time_s"] for e in entries])
-
-    free = times(make("nmpc_rti", dh), 0)
-    late = times(make("nmpc_rti", dh), 1)
-    told = times(make("nmpc_rti", dh, delay=1), 1)
+    free, late, told = delay_response_times("nmpc_rti", dh, ("single_c4_1psi", "uniform_2psi"))
     assert np.all(np.isfinite(free)) and np.all(told <= free + 0.06), (free, told)
     assert not np.isfinite(late[0]) or late[0] > told[0] + 0.5, late
     assert late[1] > told[1] + 0.05, (late, told)
