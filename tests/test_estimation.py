@@ -208,7 +208,7 @@ def _numpy_predict(f, u):
         L[nx:] *= f._d_weight[:, None]
         IL = np.eye(nx + 4) - L @ f.H
         P = IL @ f.P_prior @ IL.T + L @ f.R @ L.T
-    z_next, Az = f._jacobian(f.x, np.asarray(u, float), f.d)
+    z_next, Az = f.transition(f.x, np.asarray(u, float), f.d)
     Pn = Az @ P @ Az.T + f.Q
     Pn = 0.5 * (Pn + Pn.T)
     PH = Pn @ f.H.T

@@ -146,6 +146,12 @@ def realtime_table(controllers, truth, design, scenario, *, dt=None, log=None):
     return pd.DataFrame(rows)
 
 
+def _ranked(summary, realtime):
+    """``realtime`` indexed by controller, and the rows of ``summary`` it timed that have a position, in rank order."""
+    rt = realtime.set_index("controller")
+    return rt, summary[summary["controller"].isin(rt.index) & summary["position"].notna()]
+
+
 def best_realtime(summary, realtime):
     """The best-ranked real-time controller and its margins.
 
@@ -163,8 +169,7 @@ def best_realtime(summary, realtime):
         ``margin``; ``best_overall`` (position 1) and, if that one is not real-time, its ``mean_rank``
         and p99; ``None`` if no controller is real-time.
     """
-    rt = realtime.set_index("controller")
-    ranked = summary[summary["controller"].isin(rt.index) & summary["position"].notna()]
+    rt, ranked = _ranked(summary, realtime)
     ok = ranked[[bool(rt.loc[c, "real_time"]) for c in ranked["controller"]]]
     if ok.empty:
         return None
@@ -214,8 +219,7 @@ def verdict_by_speed(summary, realtime):
     """
     import pandas as pd
 
-    rt = realtime.set_index("controller")
-    ranked = summary[summary["controller"].isin(rt.index) & summary["position"].notna()]
+    rt, ranked = _ranked(summary, realtime)
     rows, lo = [], 0.0
     for r in ranked.itertuples():
         ratio = float(rt.loc[r.controller, "p99_over_reference"])

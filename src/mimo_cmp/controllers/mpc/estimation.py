@@ -632,8 +632,25 @@ class ExtendedKalmanFilter:
         self._ones = np.ones(N_U)
         self._step = model.filter_step().caller(self.Q, self.R)  # predict(): one generated call
 
-    def _jacobian(self, x, u, d):
-        """``(z_next, A_z)`` at ``(x, u, d)``."""
+    def transition(self, x, u, d):
+        """The augmented model's step and its Jacobian at ``(x, u, d)``: ``(z_next, A_z)``.
+
+        Parameters
+        ----------
+        x : (nx,) ndarray
+            Model state (kPa, cm^3).
+        u : (4,) ndarray, V
+            Command applied over the sample.
+        d : (4,) ndarray
+            Disturbance (kPa, output model; V, input model), held.
+
+        Returns
+        -------
+        z_next : (nx + 4,) ndarray
+            ``[F(x, v); d]``.
+        A_z : (nx + 4, nx + 4) ndarray
+            Its Jacobian in ``[x; d]``.
+        """
         nx = self.model.nx
         xn, A, B = self._eval.evaluate(x[None, :], self.model.command(u, d)[None, :])
         Az = np.zeros((self._nz, self._nz))
@@ -655,7 +672,7 @@ class ExtendedKalmanFilter:
         filter's own fixed point at that equilibrium), so the first gain is the steady one.
         """
         x0, d0 = self.model.start(y0, u0)
-        _, Az = self._jacobian(x0, np.asarray(u0, dtype=float), d0)
+        _, Az = self.transition(x0, np.asarray(u0, dtype=float), d0)
         try:
             Q = self.Q if np.min(np.diag(self.Q)) > 0 else self.Q + 1e-12 * self._I  # the DARE needs Q > 0 here
             P = scipy.linalg.solve_discrete_are(Az.T, self.H.T, Q, self.R)

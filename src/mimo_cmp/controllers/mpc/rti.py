@@ -569,20 +569,14 @@ class RTINMPC(LoopedController):
 
     def _ahead(self, m):
         """The state :attr:`delay` samples after the estimator's prediction, through the pending commands, and
-        ``Psi`` ((nx + 4) x (nx + 4)): its sensitivity to the prediction ``[x; d]`` (the disturbance held)."""
-        pm = self.model
-        nx, nz = self._nx, self._nx + N_U
+        ``Psi`` ((nx + 4) x (nx + 4)): its sensitivity to the prediction ``[x; d]`` (the disturbance held; each
+        stage :meth:`~mimo_cmp.controllers.mpc.estimation.ExtendedKalmanFilter.transition`)."""
         x, d = m.ekf.x_prior, m.ekf.d_prior
-        ev = pm.evaluator(1)
-        Psi = np.eye(nz)
-        Az = np.eye(nz)
+        Psi = np.eye(self._nx + N_U)
         for u in m.pending:
-            xn, A, B = ev.evaluate(x[None, :], pm.command(u, d)[None, :])
-            Az[:nx, :nx] = A[0]
-            if pm.disturbance == "input":
-                Az[:nx, nx:] = B[0]
+            z, Az = m.ekf.transition(x, u, d)
             Psi = Az @ Psi
-            x = xn[0]
+            x = z[:self._nx]
         return x, Psi
 
     # --- one sample ----------------------------------------------------------------------
