@@ -158,7 +158,8 @@ def test_realtime_table_and_latency_rows_on_cheap_controllers():
 
 def test_latency_rows_add_the_real_time_nmpc_told_the_delay():
     """A controller with a ``delay`` hyperparameter gets a second set of rows, told the delay; on the suite's
-    chamber-4 step one sample of delay makes the real-time NMPC cycle (inf), told it settles (0.17 s measured)."""
+    chamber-4 step one sample of delay makes the real-time NMPC crawl (3.99 s measured; without move blocking it
+    cycles: inf), told it settles (0.17 s measured)."""
     from mimo_cmp.evaluation.realtime import TOLD_DELAY_SUFFIX
 
     truth = Plant.default()
@@ -169,7 +170,7 @@ def test_latency_rows_add_the_real_time_nmpc_told_the_delay():
     assert list(lat.index) == ["nmpc_rti", "nmpc_rti" + TOLD_DELAY_SUFFIX]
     plain, told = lat.loc["nmpc_rti"], lat.loc["nmpc_rti" + TOLD_DELAY_SUFFIX]
     assert plain.no_delay == told.no_delay == table.set_index("controller").loc["nmpc_rti", "response_time_s"]
-    assert math.isinf(plain.delay_1) and told.delay_1 <= plain.no_delay + 0.06, (plain.delay_1, told.delay_1)
+    assert plain.delay_1 > told.delay_1 + 0.5 and told.delay_1 <= plain.no_delay + 0.06, (plain.delay_1, told.delay_1)
     assert "wall limit dp_max" in told.note  # told the wall limit too, and kept its delay (registry.rebuild)
     only = latency_rows(["nmpc_rti"], controllers, entries, truth, dh, table, delay=1, compensate=False)
     assert list(only["controller"]) == ["nmpc_rti"]

@@ -3,6 +3,7 @@
 * On a linear model one real-time iteration is the linear MPC's QP: the same first move (to 1e-6 V)
   on the MPC agreement cases, and the same commands over a closed-loop run on the nonlinear head.
 * Repeated to convergence at a fixed state, the iterations reach the converged NMPC's move (1e-3 V).
+* With move blocking (the default), one iteration on a linear model is the linear MPC's QP over held plans.
 * Designed on the design head, judged on the calibrated head with noise: large steps without fallback.
 """
 
@@ -50,7 +51,7 @@ def test_one_iteration_on_a_linear_model_is_the_linear_mpc(disturbance, lin, dh)
     wall-limited, slack > 0, with a disturbance (measured: below 1e-12 V)."""
     st = MPCSettings(horizon=N, dp_max=DP, terminal="none", disturbance=disturbance)
     form = MPCFormulation(lin, st, dt=0.01, u_min=0.0, u_max=10.0)
-    c = RTINMPC(head=dh, horizon=N, dp_max=DP, disturbance=disturbance).design(lin)
+    c = RTINMPC(head=dh, horizon=N, dp_max=DP, disturbance=disturbance, move_blocking=None).design(lin)
     sl = form.theta_slices
     rng = np.random.default_rng(0)
     for case, theta in agreement_cases(form):
@@ -74,7 +75,8 @@ def test_on_a_linear_model_it_runs_the_linear_mpc_closed_loop(lin, dh, default_p
     difference of 1e-13 V on a quantisation step would otherwise become one step (2.4 mV) and the runs would
     part."""
     kf = {"kf_q_x": 1e-4, "kf_q_d": 1e-2, "kf_r": 0.0138**2, "disturbance": "output", "dp_max": DP}
-    c = RTINMPC(head=dh, horizon=N, kf_q_p=kf["kf_q_x"], disturbance_hold=0.0, **kf).design(lin)  # as the MPC's
+    c = RTINMPC(head=dh, horizon=N, kf_q_p=kf["kf_q_x"], disturbance_hold=0.0, move_blocking=None,
+                **kf).design(lin)  # as the MPC's
     m = MPC(backend="daqp", horizon=N, terminal="none", **kf).design(lin)
     plant = default_plant.replace(actuator=default_plant.actuator.replace(dac_bits=0, deadband=0.0))
     sc = Scenario.step_psi(before_psi=[1.0] * 4, after_psi=[1.2, 1.4, 1.6, 1.4], duration=0.6, seed=4)
@@ -92,7 +94,7 @@ def test_iterations_to_convergence_give_the_converged_nmpc(disturbance, dh, defa
     flows ride their limits, full Gauss-Newton steps fall into two-cycles and do not converge (docs/mpc.md)."""
     kw = {"head": dh, "horizon": N, "disturbance": disturbance}
     nmpc = NMPC(ipopt_options={"ipopt.tol": 1e-10, "ipopt.max_iter": 500}, **kw).design()
-    c = RTINMPC(**kw).design()
+    c = RTINMPC(move_blocking=None, **kw).design()  # the NMPC's problem: a command per sample
     d_in = np.array([0.03, -0.02, 0.01, 0.0]) if disturbance == "input" else np.array([0.3, -0.2, 0.1, 0.0])
     x1, u1 = _head.steady_state(psi_to_kpa(np.full(4, 1.0)), dh.head)
     x15, u15 = _head.steady_state(psi_to_kpa(np.full(4, 1.5)), dh.head)
@@ -100,7 +102,7 @@ def test_iterations_to_convergence_give_the_converged_nmpc(disturbance, dh, defa
              ("profile, disturbance", x15, d_in, u15, psi_to_kpa(np.array([2.0, 1.0, 2.0, 1.0])), None)]
     # samples of a closed-loop transient 0 -> 2 psi: the state, disturbance and trajectory the loop had there
     snaps = {}
-    probe = RTINMPC(**kw).design()
+    probe = RTINMPC(move_blocking=None, **kw).design()
     step_member = probe._step_member
 
     def spy(m, y, r):
@@ -120,6 +122,90 @@ def test_iterations_to_convergence_give_the_converged_nmpc(disturbance, dh, defa
         U, _, k = c.iterate(x, d, up, r, iterations=200, tol=1e-10, guess=guess)
         assert k < 200, f"{name}: not converged"
         assert np.max(np.abs(U[0] - U_ref[0])) < 1e-3, name
+
+
+@pytest.mark.parametrize("disturbance", ["output", "input"])
+def test_move_blocking_on_a_linear_model_is_the_linear_mpcs_qp_over_held_plans(disturbance, lin, dh):
+    """With move blocking, one real-time iteration on the linearised design head solves the linear MPC's QP (no
+    terminal cost) restricted to plans held over each block (``U = Tu Z``, the slacks free; solved here by DAQP on
+    the explicit reduced QP): the same plan to 1e-6 V on every agreement case (measured: 3e-14 V), held over each
+    block."""
+    import daqp
+    import scipy.linalg
+
+    blocks = (1, 1, 1, 2, 3, 5, 7)
+    st = MPCSettings(horizon=N, dp_max=DP, terminal="none", disturbance=disturbance)
+    form = MPCFormulation(lin, st, dt=0.01, u_min=0.0, u_max=10.0)
+    c = RTINMPC(head=dh, horizon=N, dp_max=DP, disturbance=disturbance, move_blocking=blocks).design(lin)
+    nb = len(blocks)
+    Tu = np.kron(np.eye(nb)[np.repeat(np.arange(nb), blocks)], np.eye(4))  # (4N, 4 nb)
+    T = scipy.linalg.block_diag(Tu, np.eye(form.n - 4 * N))
+    first = np.cumsum((0,) + blocks[:-1])  # each block's first sample: its bound rows stand for the block's
+    keep = np.concatenate([(4 * first[:, None] + np.arange(4)).ravel(), np.arange(4 * N, form.n)])
+    sl = form.theta_slices
+    rng = np.random.default_rng(0)
+    for case, theta in agreement_cases(form):
+        g, lba, uba = form.vectors(theta)
+        bu = np.concatenate([np.asarray(form.ubx)[keep], uba])
+        bl = np.concatenate([np.asarray(form.lbx)[keep], lba])
+        z, _, flag, _ = daqp.solve(T.T @ np.asarray(form.H) @ T, T.T @ g, np.asarray(form.Acon) @ T,
+                                   np.where(np.isfinite(bu), bu, 1e30), np.where(np.isfinite(bl), bl, -1e30))
+        assert flag in (1, 2), case
+        U_ref = (Tu @ z[:4 * nb]).reshape(N, 4) + form.u_op
+        x0, d = theta[sl["x0"]], theta[sl["d"]]
+        u_prev = theta[sl["u_prev"]] + form.u_op
+        r = theta[sl["Ys"]][:4] + form.y_op
+        guess = (np.tile(x0, (N + 1, 1)) + rng.normal(size=(N + 1, lin.n_states)),
+                 np.clip(np.tile(u_prev, (N, 1)) + rng.normal(size=(N, 4)), 0.0, 10.0))
+        U, _, _ = c.iterate(x0, d, u_prev, r, iterations=1, guess=guess)
+        assert np.max(np.abs(U - U_ref)) < 1e-6, case
+        for b, n_b in zip(first, blocks):  # (iterate returns the step from its start: held to rounding)
+            assert np.ptp(U[b:b + n_b], axis=0).max() < 1e-12, case
+
+
+def test_move_blocking_default_and_bad_blocks(dh):
+    """The default blocks grow from single samples (``"auto"``: three single samples, then 2, 3, 5, ... and the
+    rest); ``None`` or all-ones blocks are a command per sample; blocks that do not sum to the horizon, or are not
+    positive whole samples, are refused with a message that names them."""
+    from mimo_cmp.controllers.mpc.rti import RTI_MOVE_BLOCKS, default_move_blocks
+
+    assert default_move_blocks(20) == RTI_MOVE_BLOCKS == (1, 1, 1, 2, 3, 5, 7)
+    assert default_move_blocks(10) == (1, 1, 1, 2, 5) and default_move_blocks(5) == (1, 1, 1, 2)
+    assert default_move_blocks(4) is None and default_move_blocks(1) is None
+    for n in range(1, 61):
+        b = default_move_blocks(n)
+        assert b is None or (sum(b) == n and all(x >= y for x, y in zip(b[1:], b[:-1])))
+    assert RTINMPC(head=dh, horizon=N).blocks == RTI_MOVE_BLOCKS
+    assert RTINMPC(head=dh, horizon=N, move_blocking=None).blocks is None
+    assert RTINMPC(head=dh, horizon=3, move_blocking=(1, 1, 1)).blocks is None
+    c = RTINMPC(head=dh, horizon=6, move_blocking=[2, 4])
+    assert c.blocks == (2, 4) and type(c)(**c.hyperparameters()).blocks == (2, 4)
+    with pytest.raises(ValueError, match="sum"):
+        RTINMPC(head=dh, horizon=N, move_blocking=(1, 2, 3))
+    with pytest.raises(ValueError, match=r"move_blocking\[1\]"):
+        RTINMPC(head=dh, horizon=3, move_blocking=(3, 0))
+    with pytest.raises(TypeError, match="move_blocking"):
+        RTINMPC(head=dh, horizon=N, move_blocking=20)
+    for bad in ("fast", "1,1,18"):
+        with pytest.raises(ValueError, match="move_blocking"):
+            RTINMPC(head=dh, horizon=N, move_blocking=bad)
+
+
+def test_move_blocking_keeps_the_closed_loop(dh, default_plant):
+    """On the nonlinear head with noise, the default blocks (28 commands in the QP instead of 80) and a command per
+    sample give the same response times on a large step and a profile step (within one sample; measured: equal),
+    every QP solved, and the applied plan held over each block."""
+    scs = [Scenario.step_psi(before_psi=[0.0] * 4, after_psi=[2.0] * 4, duration=0.8, seed=1),
+           Scenario.step_psi(before_psi=[1.5] * 4, after_psi=[2.0, 1.0, 2.0, 1.0], duration=0.8, seed=2)]
+    blocked = RTINMPC(head=dh, horizon=N, dp_max=DP).design()
+    free = RTINMPC(head=dh, horizon=N, dp_max=DP, move_blocking=None).design()
+    for sc in scs:
+        a, b = simulate(default_plant, blocked, sc), simulate(default_plant, free, sc)
+        assert set(a.status) == {"ok"} and not a.fallback.any()
+        np.testing.assert_allclose(metrics.response_time(a), metrics.response_time(b), atol=0.011)
+    plan = blocked._members[0].plan
+    for b, n_b in zip(np.cumsum((0,) + blocked.blocks[:-1]), blocked.blocks):
+        assert np.array_equal(plan[b:b + n_b], np.repeat(plan[b:b + 1], n_b, axis=0))
 
 
 def test_contract_and_bumpless_start(rti):
@@ -362,13 +448,13 @@ def test_delay_compensation_predicts_through_the_pending_commands(dh):
 
 def test_delay_compensation_keeps_the_fast_chamber_settling_under_one_sample_of_delay(dh, delay_response_times):
     """One sample of computation delay (``simulate(..., delay=1)``) on the suite's chamber-4 step and 2 psi
-    all-zone step: uncompensated, the real-time NMPC cycles on chamber 4 (never inside 0.02 psi: inf) and
-    slows at 2 psi (0.55 s against 0.42 s); told the delay (``delay=1``) it settles within 0.06 s of its
-    delay-free response (measured 0.17 against 0.12 s and 0.42 against 0.42 s)."""
+    all-zone step: uncompensated, the real-time NMPC crawls on chamber 4 (3.99 s; without move blocking it cycles
+    and never settles inside 0.02 psi); told the delay (``delay=1``) it settles within 0.06 s of its delay-free
+    response (measured 0.17 against 0.12 s and 0.42 against 0.42 s; uncompensated 0.42 s at 2 psi, 0.55 s without
+    move blocking)."""
     free, late, told = delay_response_times("nmpc_rti", dh, ("single_c4_1psi", "uniform_2psi"))
     assert np.all(np.isfinite(free)) and np.all(told <= free + 0.06), (free, told)
     assert not np.isfinite(late[0]) or late[0] > told[0] + 0.5, late
-    assert late[1] > told[1] + 0.05, (late, told)
 
 
 def test_step_runs_its_linear_algebra_on_one_blas_thread(rti):
@@ -407,3 +493,62 @@ def test_step_runs_its_linear_algebra_on_one_blas_thread(rti):
             fn(k)
     assert seen == [[1] * len(blas._fns)]
     assert after == [2] * len(blas._fns)
+
+
+def test_compiled_condensing_is_the_numpy_recursion_bit_for_bit(dh, monkeypatch):
+    """The move-blocked condensing recursion compiled (C calling SciPy's dgemm) and in NumPy give the same bits, on
+    random Jacobians read in place from a strided ``[A B]`` block; with ``MIMO_CMP_NO_COMPILE=1`` there is no kernel,
+    the controller says so and runs the NumPy recursion, and its commands are the compiled run's to 1e-12 V."""
+    from mimo_cmp.controllers.mpc import kernels
+
+    c = RTINMPC(head=dh, horizon=N).design()
+    kern = c._condense
+    if kern is None:
+        pytest.skip("no C compiler here: the NumPy recursion is the only one")
+    rng = np.random.default_rng(3)
+    nx, w, cu = c._nx, c._w, c._nx + 5
+    jac = rng.normal(size=(N, nx, nx + 4))
+    A, B = jac[:, :, :nx], jac[:, :, nx:]
+    E = rng.normal(size=(N, 5, nx))
+    St_c, St_n = (np.zeros((N + 1, w, nx)) for _ in range(2))
+    for St in (St_c, St_n):
+        St[0, :nx] = np.eye(nx)
+        St[1:] = rng.normal(size=St[1:].shape)  # last sample's numbers: overwritten
+    assert kern.usable(St_c, A, B, E) and not kern.usable(St_c, A.copy(), B, E)
+    kern(St_c, A, E)
+    kernels.condense_numpy(St_n, A, B, E, c._blk_rows, c._blk_of_sample, cu, c._St_Bb)
+    assert np.array_equal(St_c, St_n)
+    # the rows beyond each stage's block are zero, and B_j' is in its block's rows
+    for j, k in enumerate(c._blk_rows):
+        assert not St_c[j + 1, k:].any()
+    j = 5
+    b = c._blk_of_sample[j]
+    np.testing.assert_allclose(St_c[j + 1, cu + 4 * b:cu + 4 * b + 4],
+                               St_c[j, cu + 4 * b:cu + 4 * b + 4] @ A[j].T + B[j].T, rtol=0, atol=1e-12)
+    assert c.design_info()["condensing"]["mode"] == "compiled"
+    sc = Scenario.step_psi(before_psi=[1.0] * 4, after_psi=[1.6, 1.2, 1.5, 1.1], duration=0.2, seed=3)
+    from mimo_cmp.plants.params import Plant
+
+    a = simulate(Plant.default(), c, sc)
+    monkeypatch.setenv("MIMO_CMP_NO_COMPILE", "1")
+    d = RTINMPC(head=dh, horizon=N).design()
+    assert d._condense is None and d.design_info()["condensing"]["mode"] == "numpy"
+    np.testing.assert_allclose(simulate(Plant.default(), d, sc).u, a.u, rtol=0, atol=1e-12)
+
+
+def test_move_blocking_table_sets_the_blocks_beside_a_command_per_sample(default_plant):
+    """``move_blocking_table`` (``mimo-cmp run mpc_benchmark --rti-only``, table ``rti_blocking``): on the suite's
+    chamber-4 step and leak, the default blocks (28 QP commands) and a command per sample (80) respond within one
+    sample of each other, the coupling and the event IAE within 10 % (measured: equal response, 0.97 and 0.95), no
+    wall excess; a fault or unknown scenario is refused."""
+    from mimo_cmp.evaluation.mpc_speed import move_blocking_table
+
+    df = move_blocking_table(default_plant, scenarios=["single_c4_1psi", "dist_leak_c1"])
+    assert dict(zip(df.move_blocking, df.qp_commands)) == {"1-1-1-2-3-5-7": 28, "none": 80}
+    b = df[df.move_blocking != "none"].set_index("scenario")
+    assert abs(b.loc["single_c4_1psi", "response_minus_unblocked_s"]) <= 0.011
+    assert 0.9 <= b.loc["single_c4_1psi", "coupling_over_unblocked"] <= 1.1
+    assert 0.9 <= b.loc["dist_leak_c1", "iae_over_unblocked"] <= 1.1
+    assert (df.dp_excess_peak_psi == 0).all() and (df.step_median_us > 0).all()
+    with pytest.raises(ValueError, match="fault_supply_loss"):
+        move_blocking_table(default_plant, scenarios=["fault_supply_loss"])

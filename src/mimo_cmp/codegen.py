@@ -21,6 +21,11 @@ Environment:
 :meth:`CompiledFunction.raw` gives a direct ``ctypes`` caller of the compiled library with
 preallocated buffers, for a hot loop where the microseconds of CasADi's call overhead count.
 
+:func:`compile_source` compiles hand-written C the same way (cached, atomic, never raising: ``mode`` says
+whether it was compiled and why not), and :func:`blas_pointer` gives the address of SciPy's BLAS or
+LAPACK routine of that name, for such C to call (the same library, so the same numbers, as
+``scipy.linalg.blas``).
+
 :class:`SingleThreadedBLAS` runs a block of small dense linear algebra (the real-time NMPC's
 condensing and factorisation: matrices of about 100 x 100) with one BLAS thread: OpenBLAS splits
 such products over threads whose synchronisation costs more than it saves, and on a loaded
@@ -41,8 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CompiledFunction", "RawCall", "SingleThreadedBLAS", "compile_function", "compiler", "cache_dir",
-           "DEFAULT_FLAGS", "LANES", "LANE_PRELUDE_C", "lane_source"]
+__all__ = ["CompiledFunction", "CompiledSource", "RawCall", "SingleThreadedBLAS", "blas_pointer", "compile_function",
+           "compile_source", "compiler", "cache_dir", "DEFAULT_FLAGS", "LANES", "LANE_PRELUDE_C", "lane_source"]
 
 #: compiler flags: optimised, position independent, no fused multiply-add contraction (the compiled
 #: function then rounds as the VM and NumPy do, operation for operation)
@@ -178,6 +183,99 @@ def compile_function(f, *, name: str | None = None, flags=DEFAULT_FLAGS, force_v
         return CompiledFunction(ext, "compiled", library=lib, compile_time_s=compile_time, compiler=cc)
     except Exception as exc:  # noqa: BLE001 - any failure falls back to the VM, and says why
         return CompiledFunction(f, "vm", reason=f"compilation failed ({type(exc).__name__}: {exc})", compiler=cc)
+
+
+@dataclass
+class CompiledSource:
+    """Hand-written C compiled into a shared library (:func:`compile_source`), or why not.
+
+    Attributes
+    ----------
+    mode : {"compiled", "none"}
+    cdll : ctypes.CDLL or None
+        The loaded library (``None`` when not compiled).
+    library : Path or None
+    reason : str
+        Why there is no library ('' when compiled).
+    compiler : str or None
+    """
+
+    mode: str
+    cdll: object = None
+    library: Path | None = None
+    reason: str = ""
+    compiler: str | None = None
+
+    def describe(self) -> dict:
+        """For manifests: mode, compiler, library, reason."""
+        return {"mode": self.mode, "compiler": self.compiler,
+                "library": None if self.library is None else str(self.library), "reason": self.reason}
+
+
+def compile_source(source: str, name: str, *, flags=DEFAULT_FLAGS) -> CompiledSource:
+    """Compile C source into a cached shared library and load it; never raises.
+
+    Parameters
+    ----------
+    source : str
+        The C translation unit.
+    name : str
+        Library name (``lib{name}.so`` in a cache folder keyed by the source, the compiler and its flags).
+    flags : sequence of str
+        Compiler flags (default :data:`DEFAULT_FLAGS`).
+
+    Returns
+    -------
+    CompiledSource
+        ``mode == "none"`` (with the reason) when no compiler is found, compiling is disabled
+        (``MIMO_CMP_NO_COMPILE=1``), or compiling or loading fails.
+    """
+    cc = compiler()
+    if cc is None:
+        why = "compiling disabled" if os.environ.get("MIMO_CMP_NO_COMPILE") else "no C compiler found"
+        return CompiledSource("none", reason=why)
+    try:
+        key = hashlib.sha256("\n".join([source, cc, " ".join(flags)]).encode()).hexdigest()[:20]
+        folder = cache_dir() / f"{name}_{key}"
+        lib = folder / f"lib{name}.so"
+        if not lib.is_file():
+            folder.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory() as tmp:
+                src = Path(tmp) / f"{name}.c"
+                src.write_text(source)
+                tmp_lib = folder / f".lib{name}.{os.getpid()}.so"
+                proc = subprocess.run([cc, *flags, str(src), "-o", str(tmp_lib), "-lm"], capture_output=True,
+                                      text=True, timeout=600)
+                if proc.returncode != 0:
+                    raise RuntimeError(f"{Path(cc).name} failed: {proc.stderr.strip()[-400:]}")
+                os.replace(tmp_lib, lib)  # atomic: parallel workers never load a half-written library
+        return CompiledSource("compiled", cdll=ctypes.CDLL(str(lib)), library=lib, compiler=cc)
+    except Exception as exc:  # noqa: BLE001 - any failure means no library, and says why
+        return CompiledSource("none", reason=f"compilation failed ({type(exc).__name__}: {exc})", compiler=cc)
+
+
+def blas_pointer(name: str) -> int:
+    """Address of SciPy's BLAS or LAPACK routine ``name`` (e.g. ``"dgemm"``), for compiled C to call.
+
+    The routines of ``scipy.linalg.cython_blas`` / ``cython_lapack`` (Fortran calling convention: every
+    argument by pointer, 32-bit integers), which call the same library as ``scipy.linalg.blas``.
+
+    Raises
+    ------
+    KeyError
+        No such routine.
+    """
+    from scipy.linalg import cython_blas, cython_lapack
+
+    for mod in (cython_blas, cython_lapack):
+        cap = mod.__pyx_capi__.get(name)
+        if cap is not None:
+            api = ctypes.pythonapi
+            api.PyCapsule_GetName.restype, api.PyCapsule_GetName.argtypes = ctypes.c_char_p, [ctypes.py_object]
+            api.PyCapsule_GetPointer.restype = ctypes.c_void_p
+            api.PyCapsule_GetPointer.argtypes = [ctypes.py_object, ctypes.c_char_p]
+            return int(api.PyCapsule_GetPointer(cap, api.PyCapsule_GetName(cap)))
+    raise KeyError(f"no BLAS or LAPACK routine {name!r} in scipy.linalg.cython_blas / cython_lapack")
 
 
 #: Batch members computed together by a lane function (:func:`lane_source`): one AVX-512 vector,

@@ -421,6 +421,74 @@ def estimator_tradeoff_table(truth, *, horizon=20, seed=0, kf_q_p=ESTIMATOR_KF_Q
     return df
 
 
+#: the move blocks compared by :func:`move_blocking_table`: the default (``"auto"``) and a command per sample
+BLOCKING_VARIANTS = ("auto", None)
+
+
+def move_blocking_table(truth, *, horizon=20, seed=0, blocks=BLOCKING_VARIANTS, scenarios=None):
+    """The real-time NMPC with and without move blocking on the comparison's nominal scenarios.
+
+    The real-time NMPC designed on the design head of ``truth`` and told each scenario's wall limit as the
+    comparison tells it, with each ``move_blocking`` in ``blocks``, on every step and disturbance scenario of
+    the default suite (seed ``seed``; the fault scenarios are left out: a bare controller's outcome there is
+    the supervisor's business, :mod:`mimo_cmp.safety`), timed in the same run.
+
+    Parameters
+    ----------
+    truth : Plant
+    horizon : int, samples
+    seed : int
+    blocks : sequence
+        ``move_blocking`` values (``"auto"``, ``None``, or block lengths summing to ``horizon``).
+    scenarios : sequence of str, optional
+        Only these suite entries (default: every non-fault entry).
+
+    Returns
+    -------
+    DataFrame
+        One row per (blocking, scenario): ``move_blocking`` (its blocks, or "none"), ``qp_commands``, the
+        response time (s) and coupling peak (psi) of the steps, the event IAE (psi s) of the disturbances, the
+        wall excess (psi), ``step_median_us`` (the median of the controller's per-scenario step medians in this
+        run), and ``response_minus_unblocked_s`` / ``coupling_over_unblocked`` / ``iae_over_unblocked`` against
+        the rows of ``move_blocking=None`` (when it is among ``blocks``).
+    """
+    import pandas as pd
+
+    from mimo_cmp import scenarios as suite_mod
+    from mimo_cmp.controllers.mpc.rti import RTINMPC
+    from mimo_cmp.evaluation.table import controller_rows
+    from mimo_cmp.registry import design_head
+
+    design = design_head(truth)
+    entries = [e for e in suite_mod.suite(seed=seed) if e.group != "fault"]
+    if scenarios is not None:
+        known = {e.name for e in entries}
+        unknown = sorted(set(scenarios) - known)
+        if unknown:
+            raise ValueError(f"unknown or fault scenario(s) {unknown}; known: {sorted(known)}")
+        entries = [e for e in entries if e.name in set(scenarios)]
+    rows = []
+    for b in blocks:
+        rti = RTINMPC(head=design, horizon=horizon, move_blocking=b).design()
+        label = "none" if rti.blocks is None else "-".join(str(x) for x in rti.blocks)
+        by_name, timing, _ = controller_rows("nmpc_rti", rti, entries, design, truth)
+        step_us = float(np.median([t["step_median_us"] for t in timing])) if timing else np.nan
+        for e in entries:
+            r = by_name[e.name]
+            rows.append({"move_blocking": label, "qp_commands": rti._nU, "scenario": e.name, "group": e.group,
+                         "response_time_s": r["response_time_s"] if e.group != "disturbance" else np.nan,
+                         "coupling_peak_psi": r["coupling_peak_psi"] if e.group == "single" else np.nan,
+                         "event_iae_psi_s": r["event_iae_psi_s"] if e.group == "disturbance" else np.nan,
+                         "dp_excess_peak_psi": r["dp_excess_peak_psi"], "step_median_us": step_us})
+    df = pd.DataFrame(rows)
+    if (df.move_blocking == "none").any():
+        ref = df[df.move_blocking == "none"].set_index("scenario")
+        df["response_minus_unblocked_s"] = df.response_time_s - ref.response_time_s.reindex(df.scenario).to_numpy()
+        df["coupling_over_unblocked"] = df.coupling_peak_psi / ref.coupling_peak_psi.reindex(df.scenario).to_numpy()
+        df["iae_over_unblocked"] = df.event_iae_psi_s / ref.event_iae_psi_s.reindex(df.scenario).to_numpy()
+    return df
+
+
 def _rti_qps(plant, horizon, duration, seed):
     """The QPs of one closed-loop run of the real-time NMPC on the speed scenario, as explicit dense QPs.
 

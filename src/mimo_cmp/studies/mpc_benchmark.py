@@ -21,7 +21,8 @@ condensed QP, split into what can be done before the measurement and what cannot
 input and with the output disturbance model on the comparison's disturbance scenarios, and
 :func:`~mimo_cmp.evaluation.mpc_speed.estimator_tradeoff_table`: its filter's pressure process noise
 and disturbance random walk swept, coupling on the single-chamber steps against the event IAE of the
-disturbances.
+disturbances; and :func:`~mimo_cmp.evaluation.mpc_speed.move_blocking_table`: the real-time NMPC with its
+default move blocking and with a command per sample on the comparison's steps and disturbances.
 
 Differential pressure. From a vented head (0 psi) to the radial profile
 (1.0, 1.4, 1.8, 1.8) psi: the final state respects the wall limit
@@ -42,6 +43,7 @@ from mimo_cmp.evaluation.mpc_speed import (
     dp_scenario,
     estimator_tradeoff_table,
     dp_table,
+    move_blocking_table,
     offset_free_table,
     osqp_cost_table,
     rti_qp_table,
@@ -91,6 +93,10 @@ def _rti(ctx, args, plant, duration):
                               "kf_q_d, kPa^2 per sample): coupling "
                               "peak on the single-chamber steps (psi) against event IAE on the disturbances (psi s), "
                               "beside the paper's PI and LQI")
+        ctx.write_table("rti_blocking", move_blocking_table(plant, horizon=N, seed=ctx.seed),
+                        title="The real-time NMPC with its default move blocking and with a command per sample on the "
+                              "comparison's steps and disturbances: response time (s), coupling peak (psi), event IAE "
+                              "(psi s), wall excess (psi), step time (us, this run)")
 
 
 def run(ctx, args):

@@ -27,7 +27,9 @@ curvature is dropped), split in two phases:
   solution shifted by one sample, its first state replaced by ``x^-_{k+1}``; ``F`` and its
   Jacobians at all ``N`` stages in one call of compiled CasADi code
   (:class:`~mimo_cmp.controllers.mpc.estimation.StageEvaluator`); the linearised dynamics,
-  with their multiple-shooting gaps, *condensed* onto ``[dx0, dd, U]``; the condensed
+  with their multiple-shooting gaps, *condensed* onto ``[dx0, dd, U]`` (with move blocking, the
+  default: onto the blocks' commands, in one call of compiled C that calls SciPy's ``dgemm`` per
+  stage, :mod:`~mimo_cmp.controllers.mpc.kernels`, or the same products from NumPy); the condensed
   QP's Hessian factorised (Cholesky, LAPACK) and the QP transformed into DAQP's
   least-distance form ``min |w|^2 / 2  s.t.  dl <= M w <= du``. Everything the next QP
   needs is then affine in the estimator's correction ``[dx0; dd]`` and the set pressures
@@ -82,6 +84,23 @@ the product ``Psi`` of their Jacobians, and the feedback phase maps the estimate
 it (``Psi [dx; dd]``, one product), so the feedback phase costs the same. Uncompensated, one sample of
 delay makes the real-time NMPC cycle on the fast chamber 4 (``docs/mpc.md``).
 
+Move blocking
+-------------
+With ``move_blocking = (n_1, ..., n_b)`` (block lengths in samples, summing to the horizon; default
+``"auto"``, :func:`default_move_blocks`: ``(1, 1, 1, 2, 3, 5, 7)`` at 20) the plan holds its command over
+each block: ``U = Tu Z`` with ``4 b`` commands ``Z``. The prediction is unchanged (every stage, every
+output and wall row); the condensing runs onto ``[dx0, dd, Z]`` directly (``B_j`` of sample ``j`` is added to
+the rows of its block's command, so the sensitivities have ``4 b`` command rows, not ``4 N``); the costs are
+those of the held plan (``Tu' H Tu``: the rate penalty and the rate limit act only where one block meets
+the next); the command bounds are one row per block. The dense linear algebra of the preparation
+(Hessian, Cholesky, triangular inverse, the output rows ``Gy R^{-1}``) shrinks with the square to the cube
+of ``4 b``, and DAQP's problem with it (266 x 38 instead of 370 x 90 at N = 20); the active set is shifted
+by sample (a block takes the rows of the block its second sample was in). Short blocks first keep the next
+moves free; the tail's commands only shape the prediction. On a linear model one iteration is the linear
+MPC's QP over held plans (``tests/test_rti.py``); on the comparison's suite the closed loop is that without
+blocking (``docs/mpc.md``, table ``rti_blocking`` of ``mimo-cmp run mpc_benchmark --rti-only``).
+``move_blocking=None`` is the scheme without blocking, bit for bit as before.
+
 Failure handling as in the other MPCs: a QP that DAQP does not solve (after a cold retry
 when the warm start was refused) or a plan that breaks a hard limit falls back to the
 previous plan shifted by one sample, then hold; ``info.status`` and ``info.fallback`` say
@@ -90,6 +109,7 @@ so. The estimator keeps running.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -108,6 +128,7 @@ from mimo_cmp.controllers.base import (
     LoopedStepInfo,
     MemberStep,
 )
+from mimo_cmp.controllers.mpc import kernels as _kernels
 from mimo_cmp.controllers.mpc.controller import DRIVER_SETTINGS
 from mimo_cmp.controllers.mpc.estimation import ExtendedKalmanFilter, PredictionModel
 from mimo_cmp.controllers.mpc.formulation import MPCSettings
@@ -121,8 +142,8 @@ from mimo_cmp.controllers.mpc.nmpc import (
 from mimo_cmp.plants.linear import LinearModel
 from mimo_cmp.plants.params import HeadParams, Plant
 
-__all__ = ["DEFAULT_DAQP_SETTINGS", "DEFAULT_DISTURBANCE_HOLD", "DEFAULT_DISTURBANCE_RELEASE", "HOLD_SCOPES", "RTINMPC", "RTIStepInfo",
-           "RTI_KF_Q_D"]
+__all__ = ["DEFAULT_DAQP_SETTINGS", "DEFAULT_DISTURBANCE_HOLD", "DEFAULT_DISTURBANCE_RELEASE", "HOLD_SCOPES", "RTINMPC",
+           "RTIStepInfo", "RTI_KF_Q_D", "RTI_MOVE_BLOCKS", "default_move_blocks"]
 
 N_U = 4
 N_WALL = 3
@@ -131,6 +152,8 @@ N_SLACK = 10
 DEFAULT_DAQP_SETTINGS = {"primal_tol": 1e-6, "dual_tol": 1e-12, "iter_limit": 1000}
 #: DAQP's infinity
 _INF = 1e30
+#: the reductions as ufunc methods (a microsecond less each than ndarray.min and friends)
+_MIN, _MAX, _SUM = np.minimum.reduce, np.maximum.reduce, np.add.reduce
 #: a returned plan that violates a hard limit by more than this is rejected, V
 _CHECK_TOL = 1e-2
 #: default :attr:`RTINMPC.disturbance_hold` and :attr:`RTINMPC.disturbance_release`, s (``docs/mpc.md``: why)
@@ -149,8 +172,61 @@ DEFAULT_HOLD_MIN_STEP = psi_to_kpa(0.4)
 #: estimate runs away while the walls saturate); 1.0 gives 0.34 s and no excess, the same steps, and event IAEs
 #: 15-23 % higher (supply drop 0.0212, leak 0.0019, pad load 0.0392 psi s; comparison judge, seed 0)
 RTI_KF_Q_D = 1.0
+#: the default move blocks at the registered horizon (20 samples; :func:`default_move_blocks`): 7 blocks, 28 commands
+#: in the QP instead of 80. On the comparison's suite (seeds 0-2) every response time is the one without blocking, the
+#: coupling peaks and disturbance IAEs within 3 %; the step is about 20 % faster (``docs/mpc.md``)
+RTI_MOVE_BLOCKS = (1, 1, 1, 2, 3, 5, 7)
 #: DAQP's constraint-state bits (warm start): active, and active at the lower bound
 _ACTIVE, _LOWER = 1, 2
+
+
+def default_move_blocks(horizon):
+    """The default move blocks of a horizon (``move_blocking="auto"``), samples.
+
+    Three single samples (the moves the loop is about to make stay free), then blocks of 2, 3, 5, 8, ...
+    samples (each the sum of the two before) while they fit, the rest of the horizon as the last block (merged
+    into the one before when it is shorter than that one). At the registered horizon of 20:
+    :data:`RTI_MOVE_BLOCKS`.
+
+    Parameters
+    ----------
+    horizon : int, samples
+
+    Returns
+    -------
+    tuple of int or None
+        Block lengths summing to ``horizon``; ``None`` when they would all be single samples (``horizon <= 4``).
+    """
+    horizon = validation.positive_int("horizon", horizon)
+    blocks, a, b = [1] * min(3, horizon), 1, 2
+    while sum(blocks) + b <= horizon:
+        blocks.append(b)
+        a, b = b, a + b
+    rest = horizon - sum(blocks)
+    if rest:
+        if rest < blocks[-1]:
+            blocks[-1] += rest
+        else:
+            blocks.append(rest)
+    return None if all(x == 1 for x in blocks) else tuple(blocks)
+
+
+def _move_blocks(blocks, horizon):
+    """``move_blocking`` resolved against ``horizon``: ``"auto"`` (:func:`default_move_blocks`), ``None`` (a command
+    per sample) or positive block lengths (samples) that sum to ``horizon``; all ones is ``None``."""
+    if blocks is None:
+        return None
+    if isinstance(blocks, str):
+        if blocks != "auto":
+            raise ValueError(f"move_blocking must be 'auto', None or block lengths (samples), got {blocks!r}")
+        return default_move_blocks(horizon)
+    if not hasattr(blocks, "__iter__"):
+        raise TypeError(f"move_blocking must be 'auto', None or a sequence of block lengths (samples), got {blocks!r}")
+    out = tuple(validation.positive_int(f"move_blocking[{i}]", b) for i, b in enumerate(blocks))
+    if sum(out) != horizon:
+        raise ValueError(f"move_blocking {list(out)} covers {sum(out)} samples; the horizon is {horizon}: "
+                         f"the block lengths must sum to it")
+    return None if all(b == 1 for b in out) else out
 
 
 @dataclass(frozen=True)
@@ -235,6 +311,12 @@ class RTINMPC(LoopedController):
         ``simulate(..., delay=...)``). The estimator is then told the commands actually applied, and the
         problem starts from the state predicted ``delay`` samples ahead through the commands already sent
         (module docstring). Default 0: applied at once (the scheme as before, bit for bit).
+    move_blocking : "auto", sequence of int (samples), or None
+        Block lengths that sum to ``horizon``: the command is held over each block, so the QP has 4 commands
+        per block instead of per sample (module docstring, "Move blocking"). Default ``"auto"``:
+        :func:`default_move_blocks` of the horizon (:data:`RTI_MOVE_BLOCKS` at 20: 28 commands instead of 80;
+        the closed loop of the comparison is the same, ``docs/mpc.md``). ``None`` (or all ones): a command per
+        sample, the scheme without blocking. The blocks used are :attr:`blocks`.
     n_substeps : int
         RK4 steps per sample in the prediction.
     smooth_flow : float or None, cm^3/s
@@ -250,8 +332,8 @@ class RTINMPC(LoopedController):
 
     def __init__(self, *, head=None, horizon=20, kf_q_p=NMPC_KF_Q_P, disturbance_hold=DEFAULT_DISTURBANCE_HOLD,
                  disturbance_release=DEFAULT_DISTURBANCE_RELEASE, hold_scope=HOLD_SCOPES[0],
-                 hold_min_step=DEFAULT_HOLD_MIN_STEP, delay=0, n_substeps=1, smooth_flow=DEFAULT_SMOOTH_FLOW,
-                 solver_settings=None, dt=0.01, u_min=0.0, u_max=10.0, **settings):
+                 hold_min_step=DEFAULT_HOLD_MIN_STEP, delay=0, move_blocking="auto", n_substeps=1,
+                 smooth_flow=DEFAULT_SMOOTH_FLOW, solver_settings=None, dt=0.01, u_min=0.0, u_max=10.0, **settings):
         super().__init__(dt=dt, u_min=u_min, u_max=u_max)
         self.delay = validation.nonnegative_int("delay", delay)
         self.disturbance_hold = validation.nonnegative("disturbance_hold", disturbance_hold, unit="s")
@@ -265,6 +347,8 @@ class RTINMPC(LoopedController):
         settings.setdefault("disturbance", DEFAULT_NMPC_DISTURBANCE)
         settings.setdefault("kf_q_d", RTI_KF_Q_D)
         self.settings = MPCSettings(horizon=horizon, **settings)
+        self.blocks = _move_blocks(move_blocking, self.settings.horizon)
+        self.move_blocking = move_blocking if isinstance(move_blocking, str) or self.blocks is None else self.blocks
         self.kf_q_p = validation.nonnegative("kf_q_p", kf_q_p, unit="kPa^2")
         if head is None:
             head = Plant.default().head
@@ -296,7 +380,7 @@ class RTINMPC(LoopedController):
         return {"head": self.head, "horizon": self.settings.horizon, "kf_q_p": self.kf_q_p,
                 "disturbance_hold": self.disturbance_hold, "disturbance_release": self.disturbance_release,
                 "hold_scope": self.hold_scope, "hold_min_step": self.hold_min_step, "delay": self.delay,
-                "n_substeps": self.n_substeps,
+                "move_blocking": self.move_blocking, "n_substeps": self.n_substeps,
                 "smooth_flow": self.smooth_flow, "solver_settings": dict(self.solver_settings), "dt": self.dt,
                 "u_min": self.u_min, "u_max": self.u_max,
                 **{k: v for k, v in self.settings.to_dict().items() if k != "horizon"}}
@@ -306,10 +390,15 @@ class RTINMPC(LoopedController):
             return {}
         return {"scheme": "real-time iteration: one Gauss-Newton SQP step per sample, multiple shooting, condensed",
                 "prediction": self.model.describe(), "qp": "DAQP on the least-distance form (LAPACK factorisation)",
+                "decision_commands": "one per sample" if self.blocks is None else
+                                     f"one per block of {list(self.blocks)} samples",
                 "estimator": "extended Kalman filter, disturbance model " + self.settings.disturbance,
                 "disturbance_hold": {"hold_s": self.disturbance_hold, "release_s": self.disturbance_release,
                                      "scope": self.hold_scope, "min_step_kpa": self.hold_min_step},
-                "sensitivities": self._eval.describe(), "estimator_sensitivities": self.model.evaluator(1).describe(),
+                "sensitivities": self._eval.describe(),
+                "condensing": ("BLAS products per stage (NumPy)" if not self._blocked else
+                               _kernels.describe(self._condense)),
+                "estimator_sensitivities": self.model.evaluator(1).describe(),
                 "estimator_prediction": self.model.filter_step().describe(),
                 "blas": "one thread per step (OpenBLAS thread-local setting)" if self._blas.active else
                         "as configured (no OpenBLAS thread setting found)"}
@@ -336,31 +425,43 @@ class RTINMPC(LoopedController):
             raise TypeError(f"model must be None (the head) or a LinearModel, got {type(model).__name__}")
         pm = self.model
         N, nx = s.horizon, pm.nx
-        nU = N_U * N
-        self._N, self._nx, self._nU, self._n = N, nx, nU, nU + N_SLACK
+        nUf = N_U * N  # the commands of the trajectory
+        blocks = self.blocks
+        nb = N if blocks is None else len(blocks)
+        nU = N_U * nb  # the QP's commands: one per block (move blocking) or per sample
+        self._N, self._nx, self._nU, self._nUf, self._n = N, nx, nU, nUf, nU + N_SLACK
+        # move blocking: U = Tu Z (Tu: (nUf, nU), ones); the sample each block starts at, the block of each sample
+        self._blocked = nb < N
+        self._blk_of_sample = np.repeat(np.arange(nb), blocks) if self._blocked else np.arange(N)
+        self._blk_starts = np.flatnonzero(np.diff(np.concatenate([[-1], self._blk_of_sample])))
+        Tu = np.kron(np.eye(nb)[self._blk_of_sample], np.eye(N_U)) if self._blocked else None
+        self._TuT = np.ascontiguousarray(Tu.T) if self._blocked else None
         self._eval = pm.evaluator(N)
         pm.evaluator(1)  # the estimator's start, compiled now rather than at the first step
         pm.filter_step()  # the estimator's prediction, likewise
         q, ru, rdu = (np.asarray(v, dtype=float) for v in (s.q_y, s.r_u, s.r_du))
         self._qb = np.tile(q, N)
         self._rb = np.tile(ru, N)
-        Dm = np.eye(nU) - np.eye(nU, k=-N_U)  # Delta U = Dm U - [u_prev; 0]
-        self._HU_const = np.asfortranarray(2.0 * (np.diag(self._rb) + Dm.T @ (np.tile(rdu, N)[:, None] * Dm)))
+        Dm = np.eye(nUf) - np.eye(nUf, k=-N_U)  # Delta U = Dm U - [u_prev; 0]
+        HU = 2.0 * (np.diag(self._rb) + Dm.T @ (np.tile(rdu, N)[:, None] * Dm))
+        self._HU_const = np.asfortranarray(HU if Tu is None else Tu.T @ HU @ Tu)
         self._sqrt_qb = np.sqrt(self._qb)
         self._qb2 = (2.0 * self._qb)[:, None]
         self._C_first = bool(np.array_equal(pm.C, np.eye(N_U, nx)))
         self._DmS_first = 2.0 * (Dm.T[:, :N_U] * rdu[None, :])  # 2 Dm' Sb E: the u_prev term of the gradient
+        if Tu is not None:
+            self._DmS_first = Tu.T @ self._DmS_first
         Mr, m0, Md = pm.steady_maps()
         self._tMr, self._tm0, self._tMd = np.tile(Mr, (N, 1)), np.tile(m0, N), np.tile(Md, (N, 1))
         self._T4 = np.tile(np.eye(N_U), (N, 1))
         self._tCd = np.tile(pm.Cd, (N, 1))
         self._sigma = np.sqrt(2.0 * s.slack_quad)
-        self._w = nx + N_U + 1 + nU  # columns of the condensed sensitivities [dx0, dd, 1, U]
-        # row layout of the least-distance problem: bounds (n), rate (4N), p (4N), dp_hi (3N), dp_lo (3N)
-        n = self._n
-        o = {"bounds": 0, "rate": n, "p": n + nU, "dp_hi": n + 2 * nU, "dp_lo": n + 2 * nU + N_WALL * N}
+        self._w = nx + N_U + 1 + nU  # columns of the condensed sensitivities [dx0, dd, 1, U (per block)]
+        # row layout of the least-distance problem: bounds (n), rate (4 per block), p (4N), dp_hi (3N), dp_lo (3N)
+        n, nY = self._n, N_U * N
+        o = {"bounds": 0, "rate": n, "p": n + nU, "dp_hi": n + nU + nY, "dp_lo": n + nU + nY + N_WALL * N}
         self._rows = o
-        self._m = n + 2 * nU + 2 * N_WALL * N
+        self._m = n + nU + nY + 2 * N_WALL * N
         m = self._m
         # constant parts of the bounds (before the M v shift); infinite entries stay at +-_INF
         lo, hi = np.full(m, -_INF), np.full(m, _INF)
@@ -384,6 +485,8 @@ class RTINMPC(LoopedController):
         self._rb2 = 2.0 * self._rb
         self._rb2tMd = self._rb2[:, None] * self._tMd
         self._Gr_const = -self._rb2[:, None] * self._tMr
+        if Tu is not None:
+            self._rb2tMd, self._Gr_const = Tu.T @ self._rb2tMd, Tu.T @ self._Gr_const
         # [v; du; dl] before the per-step terms: the constant bounds, +-inf rows fixed
         tmpl = np.zeros((nU + 2 * m, 1 + nx + 2 * N_U))
         tmpl[nU:nU + m, 0] = hi
@@ -397,22 +500,30 @@ class RTINMPC(LoopedController):
         self._shift_rows = self._row_shift()
         # condensing: the additive rows [dd; 1] per stage, and where B_j' goes in the (N + 1, w, nx) sensitivities
         self._E = np.zeros((N, N_U + 1, nx))
-        j, r, col = np.meshgrid(np.arange(N), np.arange(N_U), np.arange(nx), indexing="ij")
+        j, r, col = np.meshgrid(np.arange(N), np.arange(N_U), np.arange(nx), indexing="ij")  # the samples' U_j
         self._St_B = ((j + 1) * self._w * nx + (nx + N_U + 1 + N_U * j + r) * nx + col).ravel()
+        # blocked: the rows of St[j] in use at sample j, up to those of its block's command (the later ones are zero),
+        # and where each stage's B_j' goes (the rows of its block's command in St[j + 1])
+        self._blk_rows = [nx + N_U + 1 + N_U * (int(b) + 1) for b in self._blk_of_sample]
+        self._St_Bb = ((j + 1) * self._w * nx + (nx + N_U + 1 + N_U * self._blk_of_sample[j] + r) * nx + col).ravel()
+        self._condense = (_kernels.condenser(N, nx, self._w, nx + N_U + 1, self._blk_rows, self._blk_of_sample)
+                          if self._blocked else None)
         self._members = []
         return self
 
     def _row_shift(self):
         """Row indices that shift the active set of the least-distance problem by one sample."""
         N, nU, n = self._N, self._nU, self._n
+        stages = np.minimum(np.arange(N) + 1, N - 1)  # stage j takes stage j + 1's rows, the last its own
+        cmds = self._blk_of_sample[np.minimum(self._blk_starts + 1, N - 1)]  # a block: the block its 2nd sample was in
 
-        def blocks(offset, w):
-            idx = np.arange(offset, offset + N * w).reshape(N, w)
-            return np.vstack([idx[1:], idx[-1:]]).ravel()
+        def rows(offset, w, src):
+            return np.arange(offset, offset + src.size * w).reshape(src.size, w)[src].ravel()
 
         o = self._rows
-        return np.concatenate([blocks(0, N_U), np.arange(nU, n), blocks(o["rate"], N_U), blocks(o["p"], N_U),
-                               blocks(o["dp_hi"], N_WALL), blocks(o["dp_lo"], N_WALL)])
+        return np.concatenate([rows(0, N_U, cmds), np.arange(nU, n), rows(o["rate"], N_U, cmds),
+                               rows(o["p"], N_U, stages), rows(o["dp_hi"], N_WALL, stages),
+                               rows(o["dp_lo"], N_WALL, stages)])
 
     # --- members ---------------------------------------------------------------------
     def _new_filter(self):
@@ -494,11 +605,22 @@ class RTINMPC(LoopedController):
             E[:, :N_U] = BT
         np.subtract(Fx, Xb[1:], out=E[:, N_U])
         E[:, N_U] -= np.matmul(B, Ub[:, :, None])[:, :, 0]
-        St.reshape(-1)[self._St_B] = BT.reshape(-1)  # the rows of U_j in St[j + 1]: B_j' (not touched below)
-        for j in range(N):  # St[j + 1][:k] = St[j][:k] A_j' + [0; E_j; 0]
-            nxt = St[j + 1]
-            np.matmul(St[j, :cu + N_U * j], AT[j], out=nxt[:cu + N_U * j])
-            nxt[nx:cu] += E[j]
+        if not self._blocked:
+            St.reshape(-1)[self._St_B] = BT.reshape(-1)  # the rows of U_j in St[j + 1]: B_j' (not touched below)
+            for j in range(N):  # St[j + 1][:k] = St[j][:k] A_j' + [0; E_j; 0]
+                nxt = St[j + 1]
+                np.matmul(St[j, :cu + N_U * j], AT[j], out=nxt[:cu + N_U * j])
+                nxt[nx:cu] += E[j]
+        else:  # onto the blocks' commands: U_j is Z_b of the block b of sample j (its rows zero before j)
+            # St[j + 1][:k] = St[j][:k] A_j' + Add_j, Add_j: E_j in the rows [dd; 1], B_j' in the rows of Z_b. The
+            # additive terms of every stage are written first (St[1:] zeroed but for them), then one BLAS call per
+            # stage adds the product: in Fortran order St[j + 1]' = A_j St[j]' + St[j + 1]' (dgemm, beta = 1)
+            # (mimo_cmp.controllers.mpc.kernels: one call of compiled C, or the same in NumPy, bit for bit)
+            cond = self._condense
+            if cond is not None and cond.usable(St, A, B, E):
+                cond(St, A, E)
+            else:
+                _kernels.condense_numpy(St, A, B, E, self._blk_rows, self._blk_of_sample, cu, self._St_Bb)
         # predicted outputs Y = y0c + Fxi [dx0; dd] + Gy U
         if self._C_first:  # C = [I 0] (the head's pressures): the first columns, no product
             Sy = St[1:, :, :N_U].transpose(0, 2, 1).reshape(N * N_U, w)
@@ -514,7 +636,8 @@ class RTINMPC(LoopedController):
         GQ2 = self._qb2 * Gy
         ne = c1  # columns of the estimate's change
         g = np.empty((nU, 1 + ne + N_U))
-        g[:, 0] = y0c @ GQ2 - self._rb2 * (self._tm0 + self._tMd @ db) - self._DmS_first @ m.u_prev
+        tr = self._rb2 * (self._tm0 + self._tMd @ db)  # the command target's term, per sample
+        g[:, 0] = y0c @ GQ2 - (tr if self._TuT is None else self._TuT @ tr) - self._DmS_first @ m.u_prev
         g[:, 1:1 + ne] = GQ2.T @ Fe
         g[:, 1 + nx:1 + ne] -= self._rb2tMd
         g[:, 1 + ne:] = self._Gr_const - GQ2.T @ self._T4
@@ -534,7 +657,7 @@ class RTINMPC(LoopedController):
         np.subtract(RUi[N_U:], RUi[:-N_U], out=rate[N_U:])
         P = _blas.dtrmm(1.0, RUi, Gy, side=1, lower=0)  # Gy RU^{-1}: the output rows
         MU[o["p"]:o["dp_hi"]] = P
-        Pw = P.reshape(N, N_U, nU)
+        Pw = P.reshape(N, N_U, nU)  # (per stage, outputs, commands)
         np.subtract(Pw[:, :3], Pw[:, 1:], out=MU[o["dp_hi"]:o["dp_lo"]].reshape(N, N_WALL, nU))
         MU[o["dp_lo"]:] = MU[o["dp_hi"]:o["dp_lo"]]
         # v = R^{-T} g; M v by the rows' structure; the rows' own bounds move with u_prev and y0c + Fe e
@@ -631,7 +754,7 @@ class RTINMPC(LoopedController):
         fallback = status != "ok"
         if not fallback:
             u = prep["RUi4"] @ (wsol[:nU] - vU)
-            if not np.all(np.isfinite(u)):
+            if not math.isfinite(_SUM(u)):  # a NaN or an infinity anywhere (or an overflow: garbage too)
                 fallback, status = True, "invalid_solution"
         if fallback:
             if m.plan is not None and m.age + 1 < N:
@@ -647,16 +770,18 @@ class RTINMPC(LoopedController):
         slack = np.nan
         if not fallback:
             z = prep["RUi"] @ (wsol[:nU] - vU)
-            U = z.reshape(N, N_U)
+            Z = z.reshape(-1, N_U)  # per block (move blocking) or per sample
             slack_v = (wsol[nU:] - self._vS) / self._sigma
-            if not self._valid(U, m.u_prev):
+            if not self._valid(Z, m.u_prev):
                 fallback, status = True, "invalid_solution"
             else:
+                U = Z[self._blk_of_sample] if self._blocked else Z  # each block's command over its samples
                 X = m.Xb + np.concatenate([xi, [1.0], z]) @ m.St  # (N + 1, nx)
                 m.plan, m.age = U, 0
                 slack = float(max(slack_v.max(), 0.0))
-                m.Xb = np.vstack([X[1:], X[-1:]])
-                m.Ub = np.vstack([U[1:], U[-1:]])
+                Xb, Ub = m.Xb, m.Ub  # the trajectory shifted by one sample, the last stage repeated (in place)
+                Xb[:-1], Xb[-1] = X[1:], X[-1]
+                Ub[:-1], Ub[-1] = U[1:], U[-1]
                 act = lam != 0.0
                 sense = np.where(act, _ACTIVE, 0) | np.where(lam < 0.0, _LOWER, 0)
                 m.sense = sense[self._shift_rows].astype(np.intc)
@@ -700,13 +825,13 @@ class RTINMPC(LoopedController):
         return np.clip(np.where(t < self.disturbance_hold, 0.0, ramp), 0.0, 1.0)
 
     def _valid(self, U, u_prev):
-        """The plan respects the command and rate limits (to :data:`_CHECK_TOL`) and is finite."""
-        if not np.all(np.isfinite(U)):
+        """The plan ``U`` (its commands per sample or per block: the same limits) respects the command and rate
+        limits (to :data:`_CHECK_TOL`) and is finite (a NaN or an infinity fails every comparison below)."""
+        lo, hi = _MIN(U, axis=None), _MAX(U, axis=None)
+        if not (lo >= self.u_min - _CHECK_TOL and hi <= self.u_max + _CHECK_TOL):
             return False
-        if U.min() < self.u_min - _CHECK_TOL or U.max() > self.u_max + _CHECK_TOL:
-            return False
-        dU = np.diff(np.vstack([u_prev, U]), axis=0)
-        return bool(np.abs(dU).max() <= self.settings.du_max + _CHECK_TOL)
+        return bool(_MAX(np.abs(np.diff(U, axis=0, prepend=u_prev[None, :])), axis=None)
+                    <= self.settings.du_max + _CHECK_TOL)
 
     # --- iterations at a fixed state (tests, accuracy reference) -----------------------------
     def iterate(self, x0, d, u_prev, r, *, iterations=1, guess=None, tol=0.0, step_size=1.0):
@@ -773,9 +898,9 @@ class RTINMPC(LoopedController):
             if status != "ok":
                 raise RuntimeError(f"the QP of iteration {k} failed: {status}")
             z = prep["RUi"] @ (wsol[:nU] - vec[:nU])
+            U_full = z.reshape(-1, N_U)[self._blk_of_sample]
             xi = np.concatenate([np.zeros(nx + N_U), [1.0], z])
             X_full = m.Xb + xi @ m.St
-            U_full = z.reshape(N, N_U)
             step = float(np.max(np.abs(U_full - m.Ub)))
             U = m.Ub + step_size * (U_full - m.Ub)
             X = m.Xb + step_size * (X_full - m.Xb)
