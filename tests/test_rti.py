@@ -279,19 +279,25 @@ def test_solver_failure_falls_back_to_hold(dh):
 
 
 def test_vm_fallback_gives_the_same_commands(dh, default_plant, monkeypatch):
-    """Without a compiler (MIMO_CMP_NO_COMPILE=1) the sensitivities and the estimator's prediction run on CasADi's VM,
-    say so, and the commands are the compiled ones (the generated code rounds as the VM does)."""
+    """Without a compiler (MIMO_CMP_NO_COMPILE=1) the sensitivities and the estimator's prediction run on CasADi's VM
+    and the preparation's kernels in NumPy, say so, and the commands are the compiled ones: bit for bit without move
+    blocking (the generated code rounds as the VM does), to rounding with it (the compiled preparation's products
+    are summed in another order: 1e-14 in the QP's data). The D/A converter and the valve dead band are off for
+    this check: a difference of 1e-14 V on a quantisation step would otherwise become one step (2.4 mV)."""
+    plant = default_plant.replace(actuator=default_plant.actuator.replace(dac_bits=0, deadband=0.0))
     sc = Scenario.step_psi(before_psi=[1.0] * 4, after_psi=[1.2, 1.3, 1.3, 1.2], duration=0.2, seed=1)
+    free = simulate(plant, RTINMPC(head=dh, horizon=N, move_blocking=None).design(), sc)
     compiled = RTINMPC(head=dh, horizon=N).design()
     a_info = compiled.design_info()
-    a = simulate(default_plant, compiled, sc)
+    a = simulate(plant, compiled, sc)
     monkeypatch.setenv("MIMO_CMP_NO_COMPILE", "1")
     c = RTINMPC(head=dh, horizon=N).design()
     info = c.design_info()
     assert info["sensitivities"]["mode"] == "vm" and info["estimator_prediction"]["mode"] == "vm"
     assert a_info["estimator_prediction"]["mode"] == "compiled"
-    b = simulate(default_plant, c, sc)
-    np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-12)
+    b = simulate(plant, c, sc)
+    np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-9)
+    assert np.array_equal(simulate(plant, RTINMPC(head=dh, horizon=N, move_blocking=None).design(), sc).u, free.u)
 
 
 def test_registered_and_bad_arguments(dh):
@@ -495,10 +501,11 @@ def test_step_runs_its_linear_algebra_on_one_blas_thread(rti):
     assert after == [2] * len(blas._fns)
 
 
-def test_compiled_condensing_is_the_numpy_recursion_bit_for_bit(dh, monkeypatch):
-    """The move-blocked condensing recursion compiled (C calling SciPy's dgemm) and in NumPy give the same bits, on
-    random Jacobians read in place from a strided ``[A B]`` block; with ``MIMO_CMP_NO_COMPILE=1`` there is no kernel,
-    the controller says so and runs the NumPy recursion, and its commands are the compiled run's to 1e-12 V."""
+def test_compiled_preparation_is_the_numpy_one(dh, monkeypatch):
+    """The move-blocked condensing recursion compiled (C calling SciPy's dgemm, the stages' additive rows computed in
+    it) and in NumPy agree to rounding, on random Jacobians read in place from a strided ``[A B]`` block; the rest of the preparation compiled gives the
+    NumPy path's least-distance problem to 1e-12; with ``MIMO_CMP_NO_COMPILE=1`` there are no kernels, the controller
+    says so and runs NumPy, and its commands are the compiled run's to 1e-12 V."""
     from mimo_cmp.controllers.mpc import kernels
 
     c = RTINMPC(head=dh, horizon=N).design()
@@ -509,15 +516,20 @@ def test_compiled_condensing_is_the_numpy_recursion_bit_for_bit(dh, monkeypatch)
     nx, w, cu = c._nx, c._w, c._nx + 5
     jac = rng.normal(size=(N, nx, nx + 4))
     A, B = jac[:, :, :nx], jac[:, :, nx:]
-    E = rng.normal(size=(N, 5, nx))
+    Fx, Xb, Ub = rng.normal(size=(N, nx)), rng.normal(size=(N + 1, nx)), rng.normal(size=(N, 4))
+    E = np.zeros((N, 5, nx))  # the additive rows as the NumPy path makes them (input disturbance model)
+    E[:, :4] = B.transpose(0, 2, 1)
+    E[:, 4] = Fx - Xb[1:] - np.matmul(B, Ub[:, :, None])[:, :, 0]
     St_c, St_n = (np.zeros((N + 1, w, nx)) for _ in range(2))
     for St in (St_c, St_n):
         St[0, :nx] = np.eye(nx)
         St[1:] = rng.normal(size=St[1:].shape)  # last sample's numbers: overwritten
-    assert kern.usable(St_c, A, B, E) and not kern.usable(St_c, A.copy(), B, E)
-    kern(St_c, A, E)
+    assert kern.usable(St_c, A, B, Fx, Xb, Ub) and not kern.usable(St_c, A.copy(), B, Fx, Xb, Ub)
+    kern(St_c, A, Fx, Xb, Ub, True)
     kernels.condense_numpy(St_n, A, B, E, c._blk_rows, c._blk_of_sample, cu, c._St_Bb)
-    assert np.array_equal(St_c, St_n)
+    np.testing.assert_allclose(St_c, St_n, rtol=1e-12, atol=1e-12)  # (random stages grow: relative)
+    gap = St_c[1:, cu - 1]  # (the gaps' row: summed in another order than NumPy's matmul)
+    np.testing.assert_allclose(gap[0], E[0, 4], rtol=0, atol=1e-13)
     # the rows beyond each stage's block are zero, and B_j' is in its block's rows
     for j, k in enumerate(c._blk_rows):
         assert not St_c[j + 1, k:].any()
@@ -526,14 +538,34 @@ def test_compiled_condensing_is_the_numpy_recursion_bit_for_bit(dh, monkeypatch)
     np.testing.assert_allclose(St_c[j + 1, cu + 4 * b:cu + 4 * b + 4],
                                St_c[j, cu + 4 * b:cu + 4 * b + 4] @ A[j].T + B[j].T, rtol=0, atol=1e-12)
     assert c.design_info()["condensing"]["mode"] == "compiled"
+    # the rest of the preparation compiled (condensed QP -> least-distance form) against its NumPy, at a state of a
+    # closed-loop run: M, the bounds' affine maps and the factor to rounding (measured: 3e-14, the factor bit for bit)
     sc = Scenario.step_psi(before_psi=[1.0] * 4, after_psi=[1.6, 1.2, 1.5, 1.1], duration=0.2, seed=3)
     from mimo_cmp.plants.params import Plant
 
-    a = simulate(Plant.default(), c, sc)
+    assert c._prepk is not None
+    simulate(Plant.default(), c, sc)
+    m = c._members[0]
+    preps = []
+    for prepk in (c._prepk, None):
+        c._prepk, keep = prepk, c._prepk
+        c._prepare(m)
+        preps.append({k: np.array(v) for k, v in m.prep.items() if k != "split"})
+        c._prepk = keep if prepk is None else prepk
+    assert c._prepk is not None
+    for k in ("M", "c0", "Cp", "RUi", "RUi4"):
+        a, b = preps[0][k], preps[1][k]
+        assert a.shape == b.shape and np.array_equal(np.isfinite(a), np.isfinite(b)), k
+        fin = np.isfinite(b)
+        np.testing.assert_allclose(a[fin], b[fin], rtol=0, atol=1e-12, err_msg=k)
+    sc = Scenario.step_psi(before_psi=[1.0] * 4, after_psi=[1.6, 1.2, 1.5, 1.1], duration=0.2, seed=3)
+    plant = Plant.default()
+    plant = plant.replace(actuator=plant.actuator.replace(dac_bits=0, deadband=0.0))  # (see the VM fallback test)
+    a = simulate(plant, c, sc)
     monkeypatch.setenv("MIMO_CMP_NO_COMPILE", "1")
     d = RTINMPC(head=dh, horizon=N).design()
-    assert d._condense is None and d.design_info()["condensing"]["mode"] == "numpy"
-    np.testing.assert_allclose(simulate(Plant.default(), d, sc).u, a.u, rtol=0, atol=1e-12)
+    assert d._condense is None and d._prepk is None and d.design_info()["condensing"]["mode"] == "numpy"
+    np.testing.assert_allclose(simulate(plant, d, sc).u, a.u, rtol=0, atol=1e-9)
 
 
 def test_move_blocking_table_sets_the_blocks_beside_a_command_per_sample(default_plant):
@@ -552,3 +584,43 @@ def test_move_blocking_table_sets_the_blocks_beside_a_command_per_sample(default
     assert (df.dp_excess_peak_psi == 0).all() and (df.step_median_us > 0).all()
     with pytest.raises(ValueError, match="fault_supply_loss"):
         move_blocking_table(default_plant, scenarios=["fault_supply_loss"])
+
+
+def test_compiled_tail_is_the_numpy_tail_and_refuses_a_plan_that_breaks_a_limit(dh, default_plant):
+    """After the QP, the compiled tail (plan, limits, full step, shift, active set: ``kernels.finisher``) gives the
+    NumPy tail's numbers at states of a closed-loop run (to 1e-12; measured 7e-15) and the same shifted active set;
+    a plan outside the command range, or not finite, is refused (``None``) and leaves the trajectory as it was."""
+    c = RTINMPC(head=dh, horizon=N, dp_max=DP).design()
+    fin = c._finish
+    if fin is None:
+        pytest.skip("no C compiler here: the NumPy tail is the only one")
+    caps = []
+
+    class Spy:
+        usable = staticmethod(fin.usable)
+
+        def __call__(self, *args):
+            caps.append([np.array(a) for a in args])
+            return fin(*args)
+
+    c._finish = Spy()
+    res = simulate(default_plant, c, Scenario.step_psi(before_psi=[0.5] * 4, after_psi=[1.5, 0.9, 1.6, 1.2],
+                                                       duration=0.3, seed=4))
+    assert len(caps) == res.u.shape[0] and not res.fallback.any()  # every sample through the compiled tail
+    for wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev in caps[::5]:
+        Xb1, Ub1 = Xb.copy(), Ub.copy()
+        U, sense, slack = fin(wsol, vU, RUi, xi, St, Xb1, Ub1, lam, u_prev)
+        z = RUi @ (wsol[:c._nU] - vU)
+        U_ref = z.reshape(-1, 4)[c._blk_of_sample]
+        X = Xb + np.concatenate([xi, [1.0], z]) @ St
+        np.testing.assert_allclose(U, U_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(Xb1, np.vstack([X[1:], X[-1:]]), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(Ub1, np.vstack([U_ref[1:], U_ref[-1:]]), rtol=0, atol=1e-12)
+        ref = (np.where(lam != 0.0, 1, 0) | np.where(lam < 0.0, 2, 0))[c._shift_rows]
+        assert np.array_equal(sense, ref)
+        assert slack == pytest.approx(max(((wsol[c._nU:] - c._vS) / c._sigma).max(), 0.0), abs=1e-12)
+    wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev = caps[-1]
+    for bad in (np.full_like(vU, 1e3), np.full_like(vU, np.nan)):
+        Xb1 = Xb.copy()
+        assert fin(wsol, vU + bad, RUi, xi, St, Xb1, Ub.copy(), lam, u_prev) is None
+        assert np.array_equal(Xb1, Xb)

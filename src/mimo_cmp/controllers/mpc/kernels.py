@@ -1,13 +1,26 @@
-r"""Compiled kernels of the real-time NMPC's preparation: hand-written C that calls SciPy's BLAS, or NumPy.
+r"""Compiled kernels of the real-time NMPC's step: hand-written C that calls SciPy's BLAS and LAPACK, or NumPy.
 
-The condensing recursion of the real-time NMPC with move blocking
-(:meth:`~mimo_cmp.controllers.mpc.rti.RTINMPC._prepare`) is one small matrix product per stage: about 20
-products of ``(k x 19) (19 x 19)``, each a few microseconds of arithmetic and as many again of Python's
-call overhead. :func:`condenser` compiles it once per machine (:func:`mimo_cmp.codegen.compile_source`)
-into a C loop that calls the same ``dgemm`` as ``scipy.linalg.blas`` (:func:`mimo_cmp.codegen.blas_pointer`),
-so that the whole recursion is one call with the numbers of the NumPy loop, bit for bit
-(``tests/test_rti.py``). Without a compiler (or with ``MIMO_CMP_NO_COMPILE=1``) :func:`condenser` returns
-``None`` and the controller runs :func:`condense_numpy`, the same recursion one SciPy call per stage.
+With move blocking (the default, :mod:`~mimo_cmp.controllers.mpc.rti`) the real-time NMPC's step is small dense
+linear algebra on about 30 commands: a few hundred thousand multiply-adds, and on the order of a hundred NumPy
+calls of a few microseconds each, which cost more than the arithmetic. Three C functions, compiled once per
+machine (:func:`mimo_cmp.codegen.compile_source`) and calling the routines of ``scipy.linalg.cython_blas`` /
+``cython_lapack`` (:func:`mimo_cmp.codegen.blas_pointer`: the same library as ``scipy.linalg.blas``), take
+those calls into one each:
+
+* :func:`condenser`: the stages' additive rows and the condensing recursion (one ``dgemm`` per stage, the
+  products of the NumPy loop :func:`condense_numpy` with the same calls: the same bits);
+* :func:`preparer`: from the condensed sensitivities to DAQP's least-distance problem (output sensitivities,
+  ``dsyrk``, ``dpotrf``, ``dtrtri``, the gradient, ``dtrmm`` and ``dgemm`` for ``R^{-1}``-products, the rows of
+  ``M`` and the bounds' affine maps): the NumPy path's numbers to rounding (summed in another order, about
+  1e-14; ``tests/test_rti.py``);
+* :func:`finisher`: after the QP, the plan, its limits, the full step along the trajectory, the shift by one
+  sample and the shifted active set.
+
+Without a compiler (or with ``MIMO_CMP_NO_COMPILE=1``) each returns ``None`` and the controller runs NumPy;
+``design_info()["condensing"]`` says which. The two paths agree to rounding; over a long closed loop with
+active constraints such differences can grow into visibly different commands (a constraint met within the
+solver's tolerance one sample earlier or later), as between any two orders of summation, so a run's numbers
+belong to its path (the manifests record it).
 
 The recursion, with ``St[j]`` the transposed sensitivity of the state ``X_j`` to the QP's parameters
 ``[dx0; dd; 1; Z]`` (``(w, nx)``; ``Z`` the blocks' commands)::
@@ -15,7 +28,8 @@ The recursion, with ``St[j]`` the transposed sensitivity of the state ``X_j`` to
     St[j + 1] = 0, then  St[j + 1][nx:cu] = E_j,  St[j + 1][cu + 4 b_j : cu + 4 b_j + 4] = B_j'
     St[j + 1][:k_j] += St[j][:k_j] A_j'                        (j = 0 .. N - 1)
 
-with ``E_j`` the additive rows ``[dd; 1]`` of stage ``j``, ``b_j`` the block of sample ``j`` and ``k_j`` the rows
+with ``E_j`` the additive rows ``[dd; 1]`` of stage ``j`` (``B_j'`` for the input disturbance model, else 0; the
+multiple-shooting gap ``Fx_j - Xb_{j+1} - B_j Ub_j``), ``b_j`` the block of sample ``j`` and ``k_j`` the rows
 in use at that stage (up to those of ``Z_{b_j}``). ``A_j`` and ``B_j`` are read in place from the stage
 Jacobians ``[A_j B_j]`` (``(N, nx, nx + 4)``, any row stride).
 """
@@ -24,10 +38,11 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import os
 
 import numpy as np
 
-__all__ = ["CONDENSE_C", "condenser", "condense_numpy"]
+__all__ = ["CONDENSE_C", "PREPARE_ARRAYS", "condenser", "condense_numpy", "finisher", "preparer"]
 
 #: The kernel's C (compiled with :data:`mimo_cmp.codegen.DEFAULT_FLAGS`: no contraction to fused multiply-adds,
 #: though only copies are done here; the products are BLAS's).
@@ -38,23 +53,34 @@ typedef void (*dgemm_t)(char *, char *, int *, int *, int *, double *, double *,
                         double *, double *, int *);
 
 /* St: (N + 1, w, nx) C order. jac: the stage Jacobians, A_j[r][c] = jac[j sj + r lda + c] (c < nx) and
-   B_j[r][c] = jac[j sj + r lda + nx + c] (c < 4). E: (N, cu - nx, nx) C order. */
+   B_j[r][c] = jac[j sj + r lda + nx + c] (c < 4). Fx (N, nx), Xb (N + 1, nx), Ub (N, 4): the stages' next states,
+   the trajectory and its commands, C order; the additive rows E_j = [B_j' (input disturbance) or 0; the gap
+   Fx_j - Xb_{j+1} - B_j Ub_j] are written here. */
 int mimo_rti_condense(int N, int nx, int w, int cu, const int *k, const int *blk, const double *jac, int sj,
-                      int lda, const double *E, double *St, void *gemm_ptr)
+                      int lda, const double *Fx, const double *Xb, const double *Ub, int input, double *St,
+                      void *gemm_ptr)
 {
     dgemm_t gemm = (dgemm_t) gemm_ptr;
     const size_t sw = (size_t) w * (size_t) nx;
-    const int ne = cu - nx;
     memset(St + sw, 0, sizeof(double) * sw * (size_t) N);
     for (int j = 0; j < N; ++j) {
         double *nxt = St + (size_t) (j + 1) * sw;
-        memcpy(nxt + (size_t) nx * (size_t) nx, E + (size_t) j * (size_t) ne * (size_t) nx,
-               sizeof(double) * (size_t) ne * (size_t) nx);
-        double *rows = nxt + (size_t) (cu + 4 * blk[j]) * (size_t) nx;
         const double *Bj = jac + (size_t) j * (size_t) sj + nx;
+        double *gap = nxt + (size_t) (nx + 4) * (size_t) nx;
+        for (int c = 0; c < nx; ++c) {
+            double s = 0.0;
+            for (int r = 0; r < 4; ++r)
+                s += Bj[(size_t) c * (size_t) lda + r] * Ub[j * 4 + r];
+            gap[c] = (Fx[(size_t) j * nx + c] - Xb[(size_t) (j + 1) * nx + c]) - s;
+        }
+        double *rows = nxt + (size_t) (cu + 4 * blk[j]) * (size_t) nx;
+        double *dd = nxt + (size_t) nx * (size_t) nx;
         for (int r = 0; r < 4; ++r)
-            for (int c = 0; c < nx; ++c)
+            for (int c = 0; c < nx; ++c) {
                 rows[r * nx + c] = Bj[(size_t) c * (size_t) lda + r];
+                if (input)
+                    dd[r * nx + c] = Bj[(size_t) c * (size_t) lda + r];
+            }
     }
     /* in Fortran order St[j + 1]' (nx x k_j) = A_j St[j]' + St[j + 1]': A_j is the transpose of the
        column-major (nx x nx, leading dimension lda) matrix at jac + j sj */
@@ -65,6 +91,265 @@ int mimo_rti_condense(int N, int nx, int w, int cu, const int *k, const int *blk
         int kj = k[j];
         gemm(&ta, &tb, &n, &kj, &n, &one, (double *) (jac + (size_t) j * (size_t) sj), &ld, St + (size_t) j * sw,
              &n, &one, St + (size_t) (j + 1) * sw, &n);
+    }
+    return 0;
+}
+
+/* ---- the rest of the preparation (blocked, C = [I 0]): condensed QP -> DAQP's least-distance form ---- */
+typedef void (*dsyrk_t)(char *, char *, int *, int *, double *, double *, int *, double *, double *, int *);
+typedef void (*dpotrf_t)(char *, int *, double *, int *, int *);
+typedef void (*dtrtri_t)(char *, char *, int *, double *, int *, int *);
+typedef void (*dtrmm_t)(char *, char *, char *, char *, int *, int *, double *, double *, int *, double *, int *);
+
+/* row-major C (M x Nc) = alpha op(A) op(B) + beta C, by the column-major dgemm on the transposes */
+static void mm(dgemm_t g, char ta, char tb, int M, int Nc, int K, double alpha, const double *A, int lda,
+               const double *B, int ldb, double beta, double *C, int ldc)
+{
+    g(&tb, &ta, &Nc, &M, &K, &alpha, (double *) B, &ldb, (double *) A, &lda, &beta, C, &ldc);
+}
+
+/* d: N, nx, w, nU, K, m, n, nY, rate, p, dp_hi, dp_lo, n_inf, nUf (row offsets of the least-distance rows).
+   p: the arrays (mimo_cmp.controllers.mpc.kernels.PREPARE_ARRAYS order), row-major. Returns 0, or 1 (the
+   Hessian is not positive definite), 2 (its factor is singular). */
+int mimo_rti_prepare(const int *d, double **p, const int *inf_rows, void **fn)
+{
+    dgemm_t gemm = (dgemm_t) fn[0];
+    dsyrk_t syrk = (dsyrk_t) fn[1];
+    dpotrf_t potrf = (dpotrf_t) fn[2];
+    dtrtri_t trtri = (dtrtri_t) fn[3];
+    dtrmm_t trmm = (dtrmm_t) fn[4];
+    const int N = d[0], nx = d[1], w = d[2], nU = d[3], K = d[4], m = d[5], n = d[6], nY = d[7];
+    const int orate = d[8], op = d[9], odh = d[10], odl = d[11], ninf = d[12], nUf = d[13];
+    const int ne = nx + 4, c1 = nx + 4, cu = nx + 5, R = nU + 2 * m, kc = 1 + ne;
+    const double *St = p[0], *Xb = p[1], *db = p[2], *up = p[3], *Cd = p[4], *yoff = p[5], *sq = p[6],
+                 *q2 = p[7], *HUc = p[8], *TuT = p[9], *rb2 = p[10], *tm0 = p[11], *tMd = p[12], *DmS = p[13],
+                 *rbMd = p[14], *Grc = p[15], *MsvS = p[16], *tmpl = p[17], *infv = p[18];
+    double *M = p[19], *c0 = p[20], *Cp = p[21], *RUi = p[22], *wk = p[23];
+    double *Sy = wk; wk += (size_t) nY * w;
+    double *Gs = wk; wk += (size_t) nY * nU;
+    double *GQ = wk; wk += (size_t) nY * nU;
+    double *HU = wk; wk += (size_t) nU * nU;
+    double *g = wk; wk += (size_t) nU * K;
+    double *V = wk; wk += (size_t) nU * K;
+    double *RV = wk; wk += (size_t) nU * K;
+    double *PV = wk; wk += (size_t) nY * K;
+    double *Yc = wk; wk += (size_t) nY * kc;
+    double *P = wk; wk += (size_t) nY * nU;
+    double *MV = wk; wk += (size_t) m * K;
+    double *tr = wk;
+    int info = 0;
+    /* outputs per unit [dx0; dd; 1; Z]: Sy[4j + i][c] = St[j + 1][c][i], the disturbance's direct term added */
+    for (int j = 0; j < N; ++j)
+        for (int i = 0; i < 4; ++i) {
+            double *row = Sy + (size_t) (4 * j + i) * w;
+            const double *src = St + (size_t) (j + 1) * w * nx + i;
+            for (int c = 0; c < w; ++c)
+                row[c] = src[(size_t) c * nx];
+            for (int l = 0; l < 4; ++l)
+                row[nx + l] += Cd[i * 4 + l];
+        }
+    /* Yc = [y0c, Fe]: the predicted outputs along the trajectory, and per unit [dx0; dd] */
+    double cdb[4];
+    for (int i = 0; i < 4; ++i) {
+        double s = 0.0;
+        for (int l = 0; l < 4; ++l)
+            s += Cd[i * 4 + l] * db[l];
+        cdb[i] = s + yoff[i];
+    }
+    for (int r = 0; r < nY; ++r) {
+        const double *row = Sy + (size_t) r * w;
+        double *yc = Yc + (size_t) r * kc;
+        yc[0] = (Xb[(size_t) (r / 4 + 1) * nx + r % 4] + cdb[r % 4]) + row[c1];
+        for (int l = 0; l < ne; ++l)
+            yc[1 + l] = row[l];
+        for (int c = 0; c < nU; ++c) {
+            const double gy = row[cu + c];
+            Gs[(size_t) r * nU + c] = gy * sq[r];
+            GQ[(size_t) r * nU + c] = q2[r] * gy;
+        }
+    }
+    /* Hessian (upper, column-major) 2 Gy' Q Gy + const; Cholesky; triangular inverse */
+    memcpy(HU, HUc, sizeof(double) * (size_t) nU * nU);
+    {
+        char uplo = 'U', tn = 'N', diag = 'N';
+        double two = 2.0, one = 1.0;
+        int nn = nU, kk = nY;
+        syrk(&uplo, &tn, &nn, &kk, &two, Gs, &nn, &one, HU, &nn);
+        potrf(&uplo, &nn, HU, &nn, &info);
+        if (info != 0)
+            return 1;
+        trtri(&uplo, &diag, &nn, HU, &nn, &info);
+        if (info != 0)
+            return 2;
+    }
+    for (int i = 0; i < nU; ++i)
+        for (int c = 0; c < nU; ++c)
+            RUi[(size_t) i * nU + c] = i <= c ? HU[i + (size_t) c * nU] : 0.0;
+    /* gradient, per unit [1, dx0, dd, r]: g[:, :kc] = GQ' Yc, then the command target's and u_prev's terms */
+    mm(gemm, 'T', 'N', nU, kc, nY, 1.0, GQ, nU, Yc, kc, 0.0, g, K);
+    for (int s = 0; s < nUf; ++s) {
+        double t = 0.0;
+        for (int l = 0; l < 4; ++l)
+            t += tMd[(size_t) s * 4 + l] * db[l];
+        tr[s] = rb2[s] * (tm0[s] + t);
+    }
+    for (int c = 0; c < nU; ++c) {
+        double a = 0.0, b = 0.0;
+        for (int s = 0; s < nUf; ++s)
+            a += TuT[(size_t) c * nUf + s] * tr[s];
+        for (int l = 0; l < 4; ++l)
+            b += DmS[c * 4 + l] * up[l];
+        double *gc = g + (size_t) c * K;
+        gc[0] = (gc[0] - a) - b;
+        for (int l = 0; l < 4; ++l)
+            gc[1 + nx + l] -= rbMd[c * 4 + l];
+        for (int i = 0; i < 4; ++i) {
+            double t = 0.0;
+            for (int j = 0; j < N; ++j)
+                t += GQ[(size_t) (4 * j + i) * nU + c];
+            gc[kc + i] = Grc[c * 4 + i] - t;
+        }
+    }
+    /* V = RUi' g, RV = RUi V, P = Gy RUi (the output rows of M), PV = P V: the triangular products by dtrmm on
+       the factor's upper triangle (column-major in HU; the row-major arrays are the transposes) */
+    {
+        char L = 'L', Rs = 'R', U = 'U', Nt = 'N', T = 'T';
+        double one = 1.0;
+        int nn = nU, kk = K, yy = nY;
+        memcpy(V, g, sizeof(double) * (size_t) nU * K);
+        trmm(&Rs, &U, &Nt, &Nt, &kk, &nn, &one, HU, &nn, V, &kk);     /* V' := V' RUi */
+        memcpy(RV, V, sizeof(double) * (size_t) nU * K);
+        trmm(&Rs, &U, &T, &Nt, &kk, &nn, &one, HU, &nn, RV, &kk);    /* RV' := V' RUi' */
+        for (int r = 0; r < nY; ++r)
+            memcpy(P + (size_t) r * nU, Sy + (size_t) r * w + cu, sizeof(double) * nU);
+        trmm(&L, &U, &T, &Nt, &nn, &yy, &one, HU, &nn, P, &nn);      /* P' := RUi' Gy' */
+    }
+    mm(gemm, 'N', 'N', nY, K, nU, 1.0, P, nU, V, K, 0.0, PV, K);
+    /* M (its first nU columns; the slacks' are constant): bounds, rate, outputs, walls (twice) */
+    for (int i = 0; i < nU; ++i) {
+        double *row = M + (size_t) i * n, *rate = M + (size_t) (orate + i) * n;
+        const double *a = RUi + (size_t) i * nU, *b = i < 4 ? a : RUi + (size_t) (i - 4) * nU;
+        for (int c = 0; c < nU; ++c) {
+            row[c] = a[c];
+            rate[c] = i < 4 ? a[c] : a[c] - b[c];
+        }
+    }
+    for (int r = 0; r < nY; ++r)
+        memcpy(M + (size_t) (op + r) * n, P + (size_t) r * nU, sizeof(double) * nU);
+    for (int j = 0; j < N; ++j)
+        for (int i = 0; i < 3; ++i) {
+            double *hi = M + (size_t) (odh + 3 * j + i) * n, *lo = M + (size_t) (odl + 3 * j + i) * n;
+            const double *a = P + (size_t) (4 * j + i) * nU;
+            for (int c = 0; c < nU; ++c)
+                hi[c] = lo[c] = a[c] - a[c + nU];
+        }
+    /* M v per unit [1, dx0, dd, r] (the rows' own values moved to the bounds) */
+    for (int r = 0; r < nY; ++r)
+        for (int k = 0; k < kc; ++k)
+            PV[(size_t) r * K + k] -= Yc[(size_t) r * kc + k];
+    for (int i = 0; i < nU; ++i) {
+        const double *a = RV + (size_t) i * K, *b = i < 4 ? a : RV + (size_t) (i - 4) * K;
+        double *row = MV + (size_t) i * K, *rate = MV + (size_t) (orate + i) * K;
+        for (int k = 0; k < K; ++k) {
+            row[k] = a[k];
+            rate[k] = i < 4 ? a[k] : a[k] - b[k];
+        }
+    }
+    memset(MV + (size_t) nU * K, 0, sizeof(double) * (size_t) (n - nU) * K);
+    memcpy(MV + (size_t) op * K, PV, sizeof(double) * (size_t) nY * K);
+    for (int j = 0; j < N; ++j)
+        for (int i = 0; i < 3; ++i) {
+            double *hi = MV + (size_t) (odh + 3 * j + i) * K, *lo = MV + (size_t) (odl + 3 * j + i) * K;
+            const double *a = PV + (size_t) (4 * j + i) * K;
+            for (int k = 0; k < K; ++k)
+                hi[k] = lo[k] = a[k] - a[k + K];
+        }
+    for (int r = 0; r < m; ++r)
+        MV[(size_t) r * K] += MsvS[r];
+    /* [v; du; dl] = the constant bounds + M v, per unit [1, dx0, dd, r]: c0 (column 1), Cp (the rest) */
+    for (int r = 0; r < nU; ++r) {  /* v */
+        const double *src = V + (size_t) r * K;
+        c0[r] = src[0];
+        memcpy(Cp + (size_t) r * (K - 1), src + 1, sizeof(double) * (K - 1));
+    }
+    for (int half = 0; half < 2; ++half)  /* du, then dl: the constant bounds + M v */
+        for (int rr = 0; rr < m; ++rr) {
+            const int r = nU + half * m + rr;
+            const double *src = MV + (size_t) rr * K, *t = tmpl + (size_t) r * K;
+            double *cp = Cp + (size_t) r * (K - 1);
+            double v0 = t[0] + src[0];
+            if (rr >= orate && rr < orate + 4)
+                v0 += up[rr - orate];
+            c0[r] = v0;
+            for (int k = 1; k < K; ++k)
+                cp[k - 1] = t[k] + src[k];
+        }
+    for (int q = 0; q < ninf; ++q) {
+        int r = inf_rows[q];
+        c0[r] = infv[q];
+        memset(Cp + (size_t) r * (K - 1), 0, sizeof(double) * (K - 1));
+    }
+    return 0;
+}
+
+/* ---- after the QP: the plan, its limits, the full step along the trajectory and the shift by one sample ----
+   d: nU, n_slack, N, nx, w, m (rows), ne (the estimate's change), nb (blocks). lim: u_min, u_max, du_max, tol.
+   z = RUi (wsol[:nU] - vU) (its blocks' commands); if the plan breaks a command or rate limit by more than tol
+   (or is not finite) returns 1 and writes nothing; else U (N x 4) = each block's command over its samples,
+   X = Xb + St' [xi; 1; z] shifted by one sample into Xb (the last stage repeated), Ub likewise from U, sense[i] =
+   the DAQP state of row shift[i] (1 active, 3 active at the lower bound), out[0] = the largest slack (>= 0). */
+int mimo_rti_finish(const int *d, const double *wsol, const double *vU, const double *RUi, const double *vS,
+                    double sigma, const double *xi, const double *St, double *Xb, double *Ub, const double *lam,
+                    const int *shift, const int *blk, const double *u_prev, const double *lim, double *U,
+                    int *sense, double *out, double *p)
+{
+    const int nU = d[0], ns = d[1], N = d[2], nx = d[3], w = d[4], m = d[5], ne = d[6], nb = d[7];
+    double *z = p + ne + 1;
+    for (int c = 0; c < nU; ++c) {
+        double s = 0.0;
+        const double *row = RUi + (size_t) c * nU;
+        for (int k = 0; k < nU; ++k)
+            s += row[k] * (wsol[k] - vU[k]);
+        z[c] = s;
+    }
+    const double lo = lim[0] - lim[3], hi = lim[1] + lim[3], rate = lim[2] + lim[3];
+    for (int b = 0; b < nb; ++b)
+        for (int i = 0; i < 4; ++i) {
+            const double v = z[4 * b + i], prev = b == 0 ? u_prev[i] : z[4 * (b - 1) + i];
+            const double dv = v - prev;
+            if (!(v >= lo && v <= hi && dv <= rate && -dv <= rate))
+                return 1;
+        }
+    for (int j = 0; j < N; ++j)
+        for (int i = 0; i < 4; ++i)
+            U[j * 4 + i] = z[4 * blk[j] + i];
+    for (int k = 0; k < ne; ++k)
+        p[k] = xi[k];
+    p[ne] = 1.0;
+    double last[64];
+    for (int j = 0; j < N; ++j) {  /* X_{j+1} from the old Xb[j + 1], into Xb[j] */
+        const double *S = St + (size_t) (j + 1) * w * nx, *x = Xb + (size_t) (j + 1) * nx;
+        for (int c = 0; c < nx; ++c) {
+            double s = 0.0;
+            for (int r = 0; r < w; ++r)
+                s += p[r] * S[(size_t) r * nx + c];
+            last[c] = x[c] + s;
+        }
+        memcpy(Xb + (size_t) j * nx, last, sizeof(double) * nx);
+    }
+    memcpy(Xb + (size_t) N * nx, last, sizeof(double) * nx);
+    memcpy(Ub, U + 4, sizeof(double) * 4 * (N - 1));
+    memcpy(Ub + 4 * (N - 1), U + 4 * (N - 1), sizeof(double) * 4);
+    double sl = 0.0;
+    for (int i = 0; i < ns; ++i) {
+        const double v = (wsol[nU + i] - vS[i]) / sigma;
+        if (v > sl)
+            sl = v;
+    }
+    out[0] = sl;
+    for (int i = 0; i < m; ++i) {
+        const double l = lam[shift[i]];
+        sense[i] = (l != 0.0 ? 1 : 0) | (l < 0.0 ? 2 : 0);
     }
     return 0;
 }
@@ -115,18 +400,173 @@ class _Condenser:
 
         self._gemm = ctypes.c_void_p(blas_pointer("dgemm"))
 
-    def usable(self, St, A, B, E):
+    def usable(self, St, A, B, Fx, Xb, Ub):
         """Whether the arrays have the layout the C reads (else the caller runs :func:`condense_numpy`)."""
         N, nx, w, cu = self._dims
-        return (St.dtype == A.dtype == E.dtype == np.float64 and St.flags.c_contiguous and E.flags.c_contiguous
-                and St.shape == (N + 1, w, nx) and E.shape == (N, cu - nx, nx) and A.shape == (N, nx, nx)
+        arrays = (St, Fx, Xb, Ub)
+        return (all(a.dtype == np.float64 and a.flags.c_contiguous for a in arrays) and A.dtype == np.float64
+                and St.shape == (N + 1, w, nx) and Fx.shape == (N, nx) and Xb.shape == (N + 1, nx)
+                and Ub.shape == (N, 4) and A.shape == (N, nx, nx)
                 and B.shape == (N, nx, 4) and A.strides[2] == 8 and A.strides == B.strides
                 and B.ctypes.data == A.ctypes.data + 8 * nx and A.strides[0] % 8 == 0 and A.strides[1] % 8 == 0)
 
-    def __call__(self, St, A, E):
+    def __call__(self, St, A, Fx, Xb, Ub, input_disturbance):
         N, nx, w, cu = self._dims
         self._fn(N, nx, w, cu, self._k_p, self._blk_p, A.ctypes.data, A.strides[0] // 8, A.strides[1] // 8,
-                 E.ctypes.data, St.ctypes.data, self._gemm)
+                 Fx.ctypes.data, Xb.ctypes.data, Ub.ctypes.data, int(bool(input_disturbance)), St.ctypes.data,
+                 self._gemm)
+
+
+#: the arrays of ``mimo_rti_prepare``, in its order: the member's (per call), the controller's constants, the outputs
+#: and the workspace
+PREPARE_ARRAYS = ("St", "Xb", "db", "u_prev", "Cd", "y_off", "sqrt_qb", "qb2", "HU_const", "TuT", "rb2", "tm0", "tMd",
+                  "DmS_first", "rb2tMd", "Gr_const", "MsvS", "template", "inf_values", "M", "c0", "Cp", "RUi", "work")
+_PER_CALL = ("St", "Xb", "db", "u_prev", "M", "c0", "Cp", "RUi")
+
+
+class _Preparer:
+    """The compiled rest of the preparation (after the condensing) for one controller's layout."""
+
+    def __init__(self, fn, source, dims, consts, inf_rows):
+        from mimo_cmp.codegen import blas_pointer
+
+        self._fn, self.source = fn, source
+        N, nx, w, nU, K, m, n, nY = dims[:8]
+        self.shapes = {"c0": (nU + 2 * m,), "Cp": (nU + 2 * m, K - 1), "RUi": (nU, nU), "M": (m, n),
+                       "St": (N + 1, w, nx), "Xb": (N + 1, nx)}
+        self._dims = np.ascontiguousarray(dims, dtype=np.intc)
+        self._consts = {k: np.ascontiguousarray(v, dtype=float) for k, v in consts.items()}  # kept alive here
+        nUf = int(dims[13])
+        size = (nY * w + 3 * nY * nU + nU * nU + 3 * nU * K + nY * K + nY * (nx + 5) + m * K + nUf)
+        self._work = np.zeros(size)
+        self._inf = np.ascontiguousarray(inf_rows, dtype=np.intc)
+        self._ptrs = (ctypes.c_void_p * len(PREPARE_ARRAYS))()
+        self._slot = {k: i for i, k in enumerate(PREPARE_ARRAYS)}
+        for k, v in self._consts.items():
+            self._ptrs[self._slot[k]] = v.ctypes.data
+        self._ptrs[self._slot["work"]] = self._work.ctypes.data
+        self._fns = (ctypes.c_void_p * 5)(*[blas_pointer(f) for f in ("dgemm", "dsyrk", "dpotrf", "dtrtri", "dtrmm")])
+
+    def usable(self, St, Xb, db, u_prev, M):
+        """Whether the member's arrays have the layout the C reads."""
+        ok = all(a.dtype == np.float64 and a.flags.c_contiguous for a in (St, Xb, db, u_prev, M))
+        return ok and St.shape == self.shapes["St"] and Xb.shape == self.shapes["Xb"] and M.shape == self.shapes["M"] \
+            and db.shape == u_prev.shape == (4,)
+
+    def __call__(self, St, Xb, db, u_prev, M):
+        """``(c0, Cp, RUi)``: fresh arrays; ``M`` written in place. ``LinAlgError`` if the Hessian is not
+        positive definite or its factor singular (as the NumPy path raises)."""
+        c0, Cp, RUi = np.empty(self.shapes["c0"]), np.empty(self.shapes["Cp"]), np.empty(self.shapes["RUi"])
+        ptrs, slot = self._ptrs, self._slot
+        for k, a in (("St", St), ("Xb", Xb), ("db", db), ("u_prev", u_prev), ("M", M), ("c0", c0), ("Cp", Cp),
+                     ("RUi", RUi)):
+            ptrs[slot[k]] = a.ctypes.data
+        rc = self._fn(self._dims.ctypes.data, ptrs, self._inf.ctypes.data, self._fns)
+        if rc == 1:
+            raise np.linalg.LinAlgError("condensed Hessian not positive definite (dpotrf, compiled preparation)")
+        if rc == 2:
+            raise np.linalg.LinAlgError("Cholesky factor singular (dtrtri, compiled preparation)")
+        return c0, Cp, RUi
+
+
+def preparer(dims, consts, inf_rows):
+    """The compiled rest of the real-time NMPC's preparation, or ``None`` (no compiler or no SciPy LAPACK pointer).
+
+    Parameters
+    ----------
+    dims : sequence of int
+        ``N, nx, w, nU, K, m, n, nY``, the row offsets ``rate, p, dp_hi, dp_lo`` of the least-distance rows, the
+        number of rows with an infinite bound, and ``4 N``.
+    consts : dict of ndarray
+        The controller's constants by the names of :data:`PREPARE_ARRAYS` (``Cd`` ... ``inf_values``).
+    inf_rows : (n_inf,) int ndarray
+        Rows of ``[v; du; dl]`` with an infinite bound.
+
+    Returns
+    -------
+    callable or None
+        ``p(St, Xb, db, u_prev, M) -> (c0, Cp, RUi)`` (check ``p.usable(...)`` first).
+    """
+    if os.environ.get("MIMO_CMP_NO_COMPILE", "").strip() not in ("", "0"):
+        return None
+    lib, fns = _library()
+    if fns is None:
+        return None
+    try:
+        return _Preparer(fns[1], lib, dims, consts, inf_rows)
+    except (KeyError, AttributeError, ImportError):
+        return None
+
+
+class _Finisher:
+    """The compiled tail of the step after the QP (:meth:`~mimo_cmp.controllers.mpc.rti.RTINMPC._step_member`)."""
+
+    def __init__(self, fn, source, dims, vS, sigma, shift_rows, blk, limits):
+        self._fn, self.source = fn, source
+        nU, ns, N, nx, w, m, ne, nb = dims
+        self._N, self._m, self._nU, self._ne, self._w = N, m, nU, ne, w
+        self._dims = np.ascontiguousarray(dims, dtype=np.intc)
+        self._vS = np.ascontiguousarray(vS, dtype=float)
+        self._sigma = ctypes.c_double(float(sigma))
+        self._shift = np.ascontiguousarray(shift_rows, dtype=np.intc)
+        self._blk = np.ascontiguousarray(blk, dtype=np.intc)
+        self._lim = np.ascontiguousarray(limits, dtype=float)
+        self._p = np.zeros(w)
+        self._out = np.zeros(1)
+        if nx > 64:
+            raise ValueError("the compiled tail holds one stage of at most 64 states")
+
+    def usable(self, wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev):
+        """Whether the arrays have the layout the C reads."""
+        arrays = (wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev)
+        return (all(a.dtype == np.float64 and a.flags.c_contiguous for a in arrays) and RUi.shape == (self._nU,) * 2
+                and xi.shape == (self._ne,) and lam.size >= int(self._shift.max()) + 1 and St.shape[1] == self._w
+                and Xb.shape[0] == self._N + 1 and Ub.shape == (self._N, 4) and wsol.size >= self._nU + self._vS.size)
+
+    def __call__(self, wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev):
+        """``(U, sense, slack)`` with ``Xb``, ``Ub`` shifted in place, or ``None`` (the plan breaks a limit)."""
+        U = np.empty((self._N, 4))
+        sense = np.empty(self._m, dtype=np.intc)
+        rc = self._fn(self._dims.ctypes.data, wsol.ctypes.data, vU.ctypes.data, RUi.ctypes.data, self._vS.ctypes.data,
+                      self._sigma, xi.ctypes.data, St.ctypes.data, Xb.ctypes.data, Ub.ctypes.data, lam.ctypes.data,
+                      self._shift.ctypes.data, self._blk.ctypes.data, u_prev.ctypes.data, self._lim.ctypes.data,
+                      U.ctypes.data, sense.ctypes.data, self._out.ctypes.data, self._p.ctypes.data)
+        if rc != 0:
+            return None
+        return U, sense, float(self._out[0])
+
+
+def finisher(dims, vS, sigma, shift_rows, blk, limits):
+    """The compiled tail of the real-time NMPC's step after the QP, or ``None`` (no compiler).
+
+    Parameters
+    ----------
+    dims : sequence of int
+        ``nU, n_slack, N, nx, w, m, ne, nb``.
+    vS : (n_slack,) ndarray
+        The slacks' constant least-distance shift; ``sigma`` their factor.
+    shift_rows : (m,) int ndarray
+        The rows that shift the active set by one sample.
+    blk : (N,) int ndarray
+        The block of each sample.
+    limits : sequence of float
+        ``u_min, u_max`` (V), ``du_max`` (V per sample) and the check's tolerance (V).
+
+    Returns
+    -------
+    callable or None
+        ``f(wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev) -> (U, sense, slack)`` or ``None`` when the plan breaks a
+        limit (check ``f.usable(...)`` first).
+    """
+    if os.environ.get("MIMO_CMP_NO_COMPILE", "").strip() not in ("", "0"):
+        return None
+    lib, fns = _library()
+    if fns is None:
+        return None
+    try:
+        return _Finisher(fns[2], lib, dims, vS, sigma, shift_rows, blk, limits)
+    except ValueError:
+        return None
 
 
 @functools.lru_cache(maxsize=1)
@@ -138,9 +578,15 @@ def _library():
         fn = lib.cdll.mimo_rti_condense
         i = ctypes.c_int
         fn.argtypes = [i, i, i, i, ctypes.POINTER(i), ctypes.POINTER(i), ctypes.c_void_p, i, i, ctypes.c_void_p,
-                       ctypes.c_void_p, ctypes.c_void_p]
+                       ctypes.c_void_p, ctypes.c_void_p, i, ctypes.c_void_p, ctypes.c_void_p]
         fn.restype = i
-        return lib, fn
+        prep = lib.cdll.mimo_rti_prepare
+        prep.argtypes = [ctypes.c_void_p] * 4
+        prep.restype = i
+        fin = lib.cdll.mimo_rti_finish
+        fin.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_double] + [ctypes.c_void_p] * 13
+        fin.restype = i
+        return lib, (fn, prep, fin)
     return lib, None
 
 
@@ -159,23 +605,28 @@ def condenser(N, nx, w, cu, k, blk):
     Returns
     -------
     callable or None
-        ``c(St, A, E)`` (check ``c.usable(St, A, B, E)`` first); ``c.source`` describes the library.
+        ``c(St, A, Fx, Xb, Ub, input_disturbance)`` (check ``c.usable(St, A, B, Fx, Xb, Ub)`` first): the
+        additive rows computed from the stages' next states ``Fx``, the trajectory ``Xb, Ub`` and the
+        disturbance model, then the recursion; ``c.source`` describes the library.
     """
-    import os
-
     if os.environ.get("MIMO_CMP_NO_COMPILE", "").strip() not in ("", "0"):
         return None
-    lib, fn = _library()
-    if fn is None:
+    lib, fns = _library()
+    if fns is None:
         return None
     try:
-        return _Condenser(fn, lib, N, nx, w, cu, k, blk)
+        return _Condenser(fns[0], lib, N, nx, w, cu, k, blk)
     except (KeyError, AttributeError, ImportError):
         return None
 
 
-def describe(c) -> dict:
-    """For manifests: how the condensing recursion runs (``c`` from :func:`condenser`, or ``None``)."""
+def describe(c, p=None) -> dict:
+    """For manifests: how the preparation runs (``c`` from :func:`condenser`, ``p`` from :func:`preparer`, or
+    ``None``): ``mode`` of the condensing, ``least_distance_form`` (the rest), the library and why not."""
     if c is None:
-        return {"mode": "numpy", "reason": "no compiled kernel (no C compiler, compiling disabled, or it failed)"}
-    return {"mode": "compiled", **c.source.describe(), "blas": "scipy.linalg.cython_blas.dgemm"}
+        disabled = os.environ.get("MIMO_CMP_NO_COMPILE", "").strip() not in ("", "0")
+        why = "compiling disabled (MIMO_CMP_NO_COMPILE)" if disabled else (_library()[0].reason or "no compiled kernel")
+        return {"mode": "numpy", "least_distance_form": "numpy", "reason": why}
+    return {"mode": "compiled", "least_distance_form": "compiled" if p is not None else "numpy",
+            **c.source.describe(), "blas": "scipy.linalg.cython_blas / cython_lapack (dgemm, dsyrk, dpotrf, dtrtri, "
+                                           "dtrmm)"}

@@ -397,7 +397,7 @@ class RTINMPC(LoopedController):
                                      "scope": self.hold_scope, "min_step_kpa": self.hold_min_step},
                 "sensitivities": self._eval.describe(),
                 "condensing": ("BLAS products per stage (NumPy)" if not self._blocked else
-                               _kernels.describe(self._condense)),
+                               _kernels.describe(self._condense, self._prepk)),
                 "estimator_sensitivities": self.model.evaluator(1).describe(),
                 "estimator_prediction": self.model.filter_step().describe(),
                 "blas": "one thread per step (OpenBLAS thread-local setting)" if self._blas.active else
@@ -498,6 +498,7 @@ class RTINMPC(LoopedController):
         self._inf_values[:, 0] = np.concatenate([np.full(int(self._hi_inf.sum()), _INF),
                                                  np.full(int(self._lo_inf.sum()), -_INF)])
         self._shift_rows = self._row_shift()
+        self._prepk = None  # the compiled rest of the preparation (move blocking, C = [I 0]; set below)
         # condensing: the additive rows [dd; 1] per stage, and where B_j' goes in the (N + 1, w, nx) sensitivities
         self._E = np.zeros((N, N_U + 1, nx))
         j, r, col = np.meshgrid(np.arange(N), np.arange(N_U), np.arange(nx), indexing="ij")  # the samples' U_j
@@ -508,6 +509,20 @@ class RTINMPC(LoopedController):
         self._St_Bb = ((j + 1) * self._w * nx + (nx + N_U + 1 + N_U * self._blk_of_sample[j] + r) * nx + col).ravel()
         self._condense = (_kernels.condenser(N, nx, self._w, nx + N_U + 1, self._blk_rows, self._blk_of_sample)
                           if self._blocked else None)
+        if self._condense is not None and self._C_first:
+            dims = [N, nx, self._w, nU, 1 + nx + 2 * N_U, m, n, nY, o["rate"], o["p"], o["dp_hi"], o["dp_lo"],
+                    self._inf_rows.size, nUf]
+            consts = {"Cd": pm.Cd, "y_off": pm.y_off, "sqrt_qb": self._sqrt_qb, "qb2": self._qb2.ravel(),
+                      "HU_const": self._HU_const, "TuT": self._TuT, "rb2": self._rb2, "tm0": self._tm0,
+                      "tMd": self._tMd, "DmS_first": self._DmS_first, "rb2tMd": self._rb2tMd,
+                      "Gr_const": self._Gr_const, "MsvS": self._MsvS, "template": self._out_template,
+                      "inf_values": self._inf_values[:, 0]}
+            self._prepk = _kernels.preparer(dims, consts, self._inf_rows)
+        self._finish = None
+        if self._prepk is not None:
+            self._finish = _kernels.finisher([nU, N_SLACK, N, nx, self._w, m, nx + N_U, nU // N_U], self._vS,
+                                             self._sigma, self._shift_rows, self._blk_of_sample,
+                                             [self.u_min, self.u_max, s.du_max, _CHECK_TOL])
         self._members = []
         return self
 
@@ -578,9 +593,12 @@ class RTINMPC(LoopedController):
             m.Ub = np.tile(m.u_prev, (self._N, 1))
 
     def _prepare(self, m):
-        """Linearise along ``m.Xb, m.Ub`` (first state: the estimator's prediction), condense, factorise."""
+        """Linearise along ``m.Xb, m.Ub`` (first state: the estimator's prediction), condense, factorise.
+
+        With move blocking and a C compiler, the condensing (with the stages' additive rows) and the rest
+        are one call of compiled C each (:mod:`~mimo_cmp.controllers.mpc.kernels`); otherwise NumPy
+        (:meth:`_condense_numpy`, :meth:`_prepare_numpy`): the same numbers to rounding."""
         N, nx, nU, w = self._N, self._nx, self._nU, self._w
-        c1, cu = nx + N_U, nx + N_U + 1
         pm = self.model
         ekf = m.ekf
         Xb, Ub = m.Xb, m.Ub
@@ -597,6 +615,30 @@ class RTINMPC(LoopedController):
             m.M = np.zeros((self._m, self._n))
             m.M[:, nU:] = self._Ms
         St = m.St
+        cond = self._condense
+        if cond is not None and cond.usable(St, A, B, Fx, Xb, Ub):  # blocked: the additive rows and the recursion
+            cond(St, A, Fx, Xb, Ub, pm.disturbance == "input")     # in one call of compiled C (kernels)
+            if self._prep_compiled(m, St, Xb, db):
+                return
+        else:
+            self._condense_numpy(St, Fx, A, B, Xb, Ub)
+        self._prepare_numpy(m, St, Xb, db)
+
+    def _prep_compiled(self, m, St, Xb, db):
+        """The rest of the preparation as one call of compiled C (blocked, ``C = [I 0]``); False: not usable."""
+        prepk = self._prepk
+        if prepk is None or not prepk.usable(St, Xb, db, m.u_prev, m.M):
+            return False
+        c0, Cp, RUi = prepk(St, Xb, db, m.u_prev, m.M)
+        m.prep = {"M": m.M, "c0": c0, "Cp": Cp, "RUi": RUi, "RUi4": np.ascontiguousarray(RUi[:N_U]),
+                  "split": (self._nU, self._nU + self._m), "compiled": True}
+        return True
+
+    def _condense_numpy(self, St, Fx, A, B, Xb, Ub):
+        """The condensing in NumPy (a command per sample; or blocked without the compiled kernel)."""
+        N, nx = self._N, self._nx
+        cu = nx + N_U + 1
+        pm = self.model
         AT = A.transpose(0, 2, 1)
         BT = B.transpose(0, 2, 1)
         # the rows [dd; 1] of each stage's additive term (B_j' for the input model, the gap c_j'), all stages at once
@@ -615,12 +657,14 @@ class RTINMPC(LoopedController):
             # St[j + 1][:k] = St[j][:k] A_j' + Add_j, Add_j: E_j in the rows [dd; 1], B_j' in the rows of Z_b. The
             # additive terms of every stage are written first (St[1:] zeroed but for them), then one BLAS call per
             # stage adds the product: in Fortran order St[j + 1]' = A_j St[j]' + St[j + 1]' (dgemm, beta = 1)
-            # (mimo_cmp.controllers.mpc.kernels: one call of compiled C, or the same in NumPy, bit for bit)
-            cond = self._condense
-            if cond is not None and cond.usable(St, A, B, E):
-                cond(St, A, E)
-            else:
-                _kernels.condense_numpy(St, A, B, E, self._blk_rows, self._blk_of_sample, cu, self._St_Bb)
+            # (mimo_cmp.controllers.mpc.kernels.condense_numpy; the compiled kernel in _prepare: the same bits)
+            _kernels.condense_numpy(St, A, B, E, self._blk_rows, self._blk_of_sample, cu, self._St_Bb)
+
+    def _prepare_numpy(self, m, St, Xb, db):
+        """From the condensed sensitivities to the least-distance problem, in NumPy (``m.prep``)."""
+        N, nx, nU, w = self._N, self._nx, self._nU, self._w
+        c1, cu = nx + N_U, nx + N_U + 1
+        pm = self.model
         # predicted outputs Y = y0c + Fxi [dx0; dd] + Gy U
         if self._C_first:  # C = [I 0] (the head's pressures): the first columns, no product
             Sy = St[1:, :, :N_U].transpose(0, 2, 1).reshape(N * N_U, w)
@@ -768,7 +812,16 @@ class RTINMPC(LoopedController):
         t1 = time.perf_counter()
         # --- preparation of the next sample
         slack = np.nan
-        if not fallback:
+        fin = self._finish if not fallback and prep.get("compiled") else None
+        if fin is not None and fin.usable(wsol, vU, prep["RUi"], xi, m.St, m.Xb, m.Ub, lam, m.u_prev):
+            # the plan, its limits, the full step and the shift in one call of compiled C (kernels.finisher)
+            done = fin(wsol, vU, prep["RUi"], xi, m.St, m.Xb, m.Ub, lam, m.u_prev)
+            if done is None:
+                fallback, status = True, "invalid_solution"
+            else:
+                m.plan, m.sense, slack = done
+                m.age = 0
+        elif not fallback:
             z = prep["RUi"] @ (wsol[:nU] - vU)
             Z = z.reshape(-1, N_U)  # per block (move blocking) or per sample
             slack_v = (wsol[nU:] - self._vS) / self._sigma
