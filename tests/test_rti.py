@@ -514,7 +514,7 @@ def test_compiled_preparation_is_the_numpy_one(dh, monkeypatch):
         pytest.skip("no C compiler here: the NumPy recursion is the only one")
     rng = np.random.default_rng(3)
     nx, w, cu = c._nx, c._w, c._nx + 5
-    jac = rng.normal(size=(N, nx, nx + 4))
+    jac = rng.normal(size=(N, nx, nx + 4))  # as the stage evaluator's buffer holds [A_j B_j]
     A, B = jac[:, :, :nx], jac[:, :, nx:]
     Fx, Xb, Ub = rng.normal(size=(N, nx)), rng.normal(size=(N + 1, nx)), rng.normal(size=(N, 4))
     E = np.zeros((N, 5, nx))  # the additive rows as the NumPy path makes them (input disturbance model)
@@ -524,8 +524,9 @@ def test_compiled_preparation_is_the_numpy_one(dh, monkeypatch):
     for St in (St_c, St_n):
         St[0, :nx] = np.eye(nx)
         St[1:] = rng.normal(size=St[1:].shape)  # last sample's numbers: overwritten
-    assert kern.usable(St_c, A, B, Fx, Xb, Ub) and not kern.usable(St_c, A.copy(), B, Fx, Xb, Ub)
-    kern(St_c, A, Fx, Xb, Ub, True)
+    with pytest.raises(ValueError, match="layout"):
+        kern.bind(St_c, Xb, Ub[:-1], Fx, jac, True)
+    kern.bind(St_c, Xb, Ub, Fx.ravel(), jac.ravel(), True)()
     kernels.condense_numpy(St_n, A, B, E, c._blk_rows, c._blk_of_sample, cu, c._St_Bb)
     np.testing.assert_allclose(St_c, St_n, rtol=1e-12, atol=1e-12)  # (random stages grow: relative)
     gap = St_c[1:, cu - 1]  # (the gaps' row: summed in another order than NumPy's matmul)
@@ -546,13 +547,15 @@ def test_compiled_preparation_is_the_numpy_one(dh, monkeypatch):
     assert c._prepk is not None
     simulate(Plant.default(), c, sc)
     m = c._members[0]
-    preps = []
-    for prepk in (c._prepk, None):
-        c._prepk, keep = prepk, c._prepk
+    preps, compiled = [], c._prepk
+    Xb0, Ub0 = m.Xb.copy(), m.Ub.copy()
+    for prepk in (compiled, None):  # None: no preparer, so no binding: the NumPy path
+        c._prepk, m.kern = prepk, None
+        m.Xb[:], m.Ub[:] = Xb0, Ub0
         c._prepare(m)
-        preps.append({k: np.array(v) for k, v in m.prep.items() if k != "split"})
-        c._prepk = keep if prepk is None else prepk
-    assert c._prepk is not None
+        assert (m.kern is not None) == (prepk is not None)
+        preps.append({k: np.array(v) for k, v in m.prep.items() if k not in ("split", "compiled")})
+    c._prepk = compiled
     for k in ("M", "c0", "Cp", "RUi", "RUi4"):
         a, b = preps[0][k], preps[1][k]
         assert a.shape == b.shape and np.array_equal(np.isfinite(a), np.isfinite(b)), k
@@ -589,27 +592,34 @@ def test_move_blocking_table_sets_the_blocks_beside_a_command_per_sample(default
 def test_compiled_tail_is_the_numpy_tail_and_refuses_a_plan_that_breaks_a_limit(dh, default_plant):
     """After the QP, the compiled tail (plan, limits, full step, shift, active set: ``kernels.finisher``) gives the
     NumPy tail's numbers at states of a closed-loop run (to 1e-12; measured 7e-15) and the same shifted active set;
-    a plan outside the command range, or not finite, is refused (``None``) and leaves the trajectory as it was."""
+    a plan outside the command range, or not finite, is refused (code 1) and leaves the trajectory as it was."""
     c = RTINMPC(head=dh, horizon=N, dp_max=DP).design()
     fin = c._finish
     if fin is None:
         pytest.skip("no C compiler here: the NumPy tail is the only one")
     caps = []
+    bind = c._bind
 
-    class Spy:
-        usable = staticmethod(fin.usable)
+    def spying_bind(m):  # the member's bound tail, its inputs copied before each call
+        k = bind(m)
+        finish = k.finish
 
-        def __call__(self, *args):
-            caps.append([np.array(a) for a in args])
-            return fin(*args)
+        def spy():
+            caps.append([np.array(a) for a in (k.wsol, k.vU, k.RUi, k.xi, m.St, m.Xb, m.Ub, k.lam, k.up_fin)])
+            return finish()
 
-    c._finish = Spy()
+        k.finish = spy
+        return k
+
+    c._bind = spying_bind
     res = simulate(default_plant, c, Scenario.step_psi(before_psi=[0.5] * 4, after_psi=[1.5, 0.9, 1.6, 1.2],
                                                        duration=0.3, seed=4))
     assert len(caps) == res.u.shape[0] and not res.fallback.any()  # every sample through the compiled tail
+    U, sense = np.zeros((N, 4)), np.zeros(c._m, dtype=np.intc)
     for wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev in caps[::5]:
         Xb1, Ub1 = Xb.copy(), Ub.copy()
-        U, sense, slack = fin(wsol, vU, RUi, xi, St, Xb1, Ub1, lam, u_prev)
+        assert fin.bind(wsol, vU, RUi, xi, St, Xb1, Ub1, lam, u_prev, U, sense)() == 0
+        slack = fin.slack
         z = RUi @ (wsol[:c._nU] - vU)
         U_ref = z.reshape(-1, 4)[c._blk_of_sample]
         X = Xb + np.concatenate([xi, [1.0], z]) @ St
@@ -622,5 +632,5 @@ def test_compiled_tail_is_the_numpy_tail_and_refuses_a_plan_that_breaks_a_limit(
     wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev = caps[-1]
     for bad in (np.full_like(vU, 1e3), np.full_like(vU, np.nan)):
         Xb1 = Xb.copy()
-        assert fin(wsol, vU + bad, RUi, xi, St, Xb1, Ub.copy(), lam, u_prev) is None
+        assert fin.bind(wsol, vU + bad, RUi, xi, St, Xb1, Ub.copy(), lam, u_prev, U, sense)() == 1
         assert np.array_equal(Xb1, Xb)

@@ -505,10 +505,11 @@ def _rti_qps(plant, horizon, duration, seed):
     step_member = ctrl._step_member
 
     def tap(m, y, r):
-        M = np.array(m.prep["M"])  # the controller reuses the buffer in its next preparation
+        # this sample's QP data, copied: the controller reuses its buffers in the next preparation
+        prep = {k: np.array(v) if isinstance(v, np.ndarray) else v for k, v in (m.prep or {}).items()}
         out = step_member(m, y, r)
-        prep, vU, du, dl = m.last_qp
-        taken.append(({**prep, "M": M}, vU, du, dl, out.u))
+        _, vU, du, dl = m.last_qp
+        taken.append((prep, vU, du, dl, out.u))
         return out
 
     ctrl._step_member = tap

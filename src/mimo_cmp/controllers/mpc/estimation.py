@@ -184,6 +184,22 @@ class StageEvaluator:
         """For manifests: how the sensitivities are evaluated (compiled or VM, and why)."""
         return {**self.compiled.describe(), "stages": self.n}
 
+    @property
+    def buffers(self):
+        """``(Xn, J)``: the compiled caller's output buffers, ``Xn`` (n * nx,) and ``J = [A B]`` (n * nx * (nx + 4),),
+        C order by stage, row and column (``None`` on the VM). Written by :meth:`run`."""
+        return None if self._raw is None else (self._raw.outputs[0], self._raw.outputs[1])
+
+    def run(self, X, V):
+        """The compiled function at the stages ``X`` (n, nx), ``V`` (n, 4), its results left in :attr:`buffers`
+        (no copies; compiled mode only: ``RuntimeError`` on the VM)."""
+        r = self._raw
+        if r is None:
+            raise RuntimeError("StageEvaluator.run needs the compiled function (the VM has no buffers)")
+        r.inputs[0][:] = X.reshape(-1)
+        r.inputs[1][:] = V.reshape(-1)
+        r()
+
     def evaluate(self, X, V):
         """``(Xn, A, B)`` at the stages ``X`` (n, nx), ``V`` (n, 4); fresh arrays."""
         n, nx = self.n, self.nx

@@ -7,8 +7,9 @@ machine (:func:`mimo_cmp.codegen.compile_source`) and calling the routines of ``
 ``cython_lapack`` (:func:`mimo_cmp.codegen.blas_pointer`: the same library as ``scipy.linalg.blas``), take
 those calls into one each:
 
-* :func:`condenser`: the stages' additive rows and the condensing recursion (one ``dgemm`` per stage, the
-  products of the NumPy loop :func:`condense_numpy` with the same calls: the same bits);
+* :func:`condenser`: the stages' additive rows and the condensing recursion (one ``dgemm`` per stage: the
+  calls of the NumPy loop :func:`condense_numpy`; the additive rows' small sums in another order, so the same
+  numbers to rounding);
 * :func:`preparer`: from the condensed sensitivities to DAQP's least-distance problem (output sensitivities,
   ``dsyrk``, ``dpotrf``, ``dtrtri``, the gradient, ``dtrmm`` and ``dgemm`` for ``R^{-1}``-products, the rows of
   ``M`` and the bounds' affine maps): the NumPy path's numbers to rounding (summed in another order, about
@@ -400,28 +401,27 @@ class _Condenser:
 
         self._gemm = ctypes.c_void_p(blas_pointer("dgemm"))
 
-    def usable(self, St, A, B, Fx, Xb, Ub):
-        """Whether the arrays have the layout the C reads (else the caller runs :func:`condense_numpy`)."""
+    def bind(self, St, Xb, Ub, Fx, J, input_disturbance):
+        """A call without arguments on these arrays (the member's ``St``, ``Xb``, ``Ub``; the evaluator's output
+        buffers ``Fx`` (N nx,) and ``J`` (N nx (nx + 4),): :attr:`StageEvaluator.buffers`), their addresses taken
+        once, here. ``ValueError`` if their layout is not this condenser's."""
         N, nx, w, cu = self._dims
-        arrays = (St, Fx, Xb, Ub)
-        return (all(a.dtype == np.float64 and a.flags.c_contiguous for a in arrays) and A.dtype == np.float64
-                and St.shape == (N + 1, w, nx) and Fx.shape == (N, nx) and Xb.shape == (N + 1, nx)
-                and Ub.shape == (N, 4) and A.shape == (N, nx, nx)
-                and B.shape == (N, nx, 4) and A.strides[2] == 8 and A.strides == B.strides
-                and B.ctypes.data == A.ctypes.data + 8 * nx and A.strides[0] % 8 == 0 and A.strides[1] % 8 == 0)
-
-    def __call__(self, St, A, Fx, Xb, Ub, input_disturbance):
-        N, nx, w, cu = self._dims
-        self._fn(N, nx, w, cu, self._k_p, self._blk_p, A.ctypes.data, A.strides[0] // 8, A.strides[1] // 8,
-                 Fx.ctypes.data, Xb.ctypes.data, Ub.ctypes.data, int(bool(input_disturbance)), St.ctypes.data,
-                 self._gemm)
+        if not (St.shape == (N + 1, w, nx) and Xb.shape == (N + 1, nx) and Ub.shape == (N, 4)
+                and Fx.size == N * nx and J.size == N * nx * (nx + 4)
+                and all(a.dtype == np.float64 and a.flags.c_contiguous for a in (St, Xb, Ub, Fx, J))):
+            raise ValueError("the arrays do not have the layout of this condenser")
+        v = ctypes.c_void_p
+        args = (N, nx, w, cu, self._k_p, self._blk_p, v(J.ctypes.data), nx * (nx + 4), nx + 4, v(Fx.ctypes.data),
+                v(Xb.ctypes.data), v(Ub.ctypes.data), int(bool(input_disturbance)), v(St.ctypes.data), self._gemm)
+        call = functools.partial(self._fn, *args)
+        call.keep = (St, Xb, Ub, Fx, J)  # (the addresses stay valid while the call lives)
+        return call
 
 
 #: the arrays of ``mimo_rti_prepare``, in its order: the member's (per call), the controller's constants, the outputs
 #: and the workspace
 PREPARE_ARRAYS = ("St", "Xb", "db", "u_prev", "Cd", "y_off", "sqrt_qb", "qb2", "HU_const", "TuT", "rb2", "tm0", "tMd",
                   "DmS_first", "rb2tMd", "Gr_const", "MsvS", "template", "inf_values", "M", "c0", "Cp", "RUi", "work")
-_PER_CALL = ("St", "Xb", "db", "u_prev", "M", "c0", "Cp", "RUi")
 
 
 class _Preparer:
@@ -433,7 +433,7 @@ class _Preparer:
         self._fn, self.source = fn, source
         N, nx, w, nU, K, m, n, nY = dims[:8]
         self.shapes = {"c0": (nU + 2 * m,), "Cp": (nU + 2 * m, K - 1), "RUi": (nU, nU), "M": (m, n),
-                       "St": (N + 1, w, nx), "Xb": (N + 1, nx)}
+                       "St": (N + 1, w, nx), "Xb": (N + 1, nx), "db": (4,), "u_prev": (4,)}
         self._dims = np.ascontiguousarray(dims, dtype=np.intc)
         self._consts = {k: np.ascontiguousarray(v, dtype=float) for k, v in consts.items()}  # kept alive here
         nUf = int(dims[13])
@@ -447,26 +447,20 @@ class _Preparer:
         self._ptrs[self._slot["work"]] = self._work.ctypes.data
         self._fns = (ctypes.c_void_p * 5)(*[blas_pointer(f) for f in ("dgemm", "dsyrk", "dpotrf", "dtrtri", "dtrmm")])
 
-    def usable(self, St, Xb, db, u_prev, M):
-        """Whether the member's arrays have the layout the C reads."""
-        ok = all(a.dtype == np.float64 and a.flags.c_contiguous for a in (St, Xb, db, u_prev, M))
-        return ok and St.shape == self.shapes["St"] and Xb.shape == self.shapes["Xb"] and M.shape == self.shapes["M"] \
-            and db.shape == u_prev.shape == (4,)
-
-    def __call__(self, St, Xb, db, u_prev, M):
-        """``(c0, Cp, RUi)``: fresh arrays; ``M`` written in place. ``LinAlgError`` if the Hessian is not
-        positive definite or its factor singular (as the NumPy path raises)."""
-        c0, Cp, RUi = np.empty(self.shapes["c0"]), np.empty(self.shapes["Cp"]), np.empty(self.shapes["RUi"])
-        ptrs, slot = self._ptrs, self._slot
-        for k, a in (("St", St), ("Xb", Xb), ("db", db), ("u_prev", u_prev), ("M", M), ("c0", c0), ("Cp", Cp),
-                     ("RUi", RUi)):
-            ptrs[slot[k]] = a.ctypes.data
-        rc = self._fn(self._dims.ctypes.data, ptrs, self._inf.ctypes.data, self._fns)
-        if rc == 1:
-            raise np.linalg.LinAlgError("condensed Hessian not positive definite (dpotrf, compiled preparation)")
-        if rc == 2:
-            raise np.linalg.LinAlgError("Cholesky factor singular (dtrtri, compiled preparation)")
-        return c0, Cp, RUi
+    def bind(self, St, Xb, db, u_prev, M, c0, Cp, RUi):
+        """A call without arguments on these arrays (inputs ``St``, ``Xb``, ``db``, ``u_prev``; outputs ``M``, ``c0``,
+        ``Cp``, ``RUi``, all the member's, written in place), returning the C function's code (0 ok, 1 the Hessian is
+        not positive definite, 2 its factor singular). ``ValueError`` if their layout is not this preparer's."""
+        arrays = {"St": St, "Xb": Xb, "db": db, "u_prev": u_prev, "M": M, "c0": c0, "Cp": Cp, "RUi": RUi}
+        for k, a in arrays.items():
+            if a.dtype != np.float64 or not a.flags.c_contiguous or a.shape != self.shapes[k]:
+                raise ValueError(f"{k} does not have the layout of this preparer")
+        ptrs = (ctypes.c_void_p * len(PREPARE_ARRAYS))(*self._ptrs)
+        for k, a in arrays.items():
+            ptrs[self._slot[k]] = a.ctypes.data
+        call = functools.partial(self._fn, self._dims.ctypes.data, ptrs, self._inf.ctypes.data, self._fns)
+        call.keep = (ptrs, arrays)  # (the addresses stay valid while the call lives)
+        return call
 
 
 def preparer(dims, consts, inf_rows):
@@ -485,7 +479,7 @@ def preparer(dims, consts, inf_rows):
     Returns
     -------
     callable or None
-        ``p(St, Xb, db, u_prev, M) -> (c0, Cp, RUi)`` (check ``p.usable(...)`` first).
+        ``p.bind(St, Xb, db, u_prev, M, c0, Cp, RUi)``: a call on one member's arrays.
     """
     if os.environ.get("MIMO_CMP_NO_COMPILE", "").strip() not in ("", "0"):
         return None
@@ -516,24 +510,33 @@ class _Finisher:
         if nx > 64:
             raise ValueError("the compiled tail holds one stage of at most 64 states")
 
-    def usable(self, wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev):
-        """Whether the arrays have the layout the C reads."""
-        arrays = (wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev)
-        return (all(a.dtype == np.float64 and a.flags.c_contiguous for a in arrays) and RUi.shape == (self._nU,) * 2
-                and xi.shape == (self._ne,) and lam.size >= int(self._shift.max()) + 1 and St.shape[1] == self._w
-                and Xb.shape[0] == self._N + 1 and Ub.shape == (self._N, 4) and wsol.size >= self._nU + self._vS.size)
+    def bind(self, wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev, U, sense):
+        """A call without arguments on these arrays (the member's: ``wsol``, ``vU``, ``xi``, ``lam``, ``u_prev`` filled
+        before each call; ``Xb``, ``Ub`` shifted in place, ``U`` and ``sense`` written, the slack in :attr:`slack`),
+        returning the C function's code (0: the plan kept, 1: refused, nothing written). ``ValueError`` if their
+        layout is not this finisher's."""
+        for a in (wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev, U):
+            if a.dtype != np.float64 or not a.flags.c_contiguous:
+                raise ValueError("an array does not have the layout of this finisher")
+        if not (sense.dtype == np.intc and sense.shape == (self._m,) and U.shape == (self._N, 4)
+                and RUi.shape == (self._nU,) * 2 and xi.shape == (self._ne,) and lam.size > int(self._shift.max())
+                and wsol.size >= self._nU + self._vS.size and Xb.shape[0] == self._N + 1 and St.shape[1] == self._w
+                and Ub.shape == (self._N, 4) and vU.shape == (self._nU,) and u_prev.shape == (4,)):
+            raise ValueError("the arrays do not have the shapes of this finisher")
+        v = ctypes.c_void_p
+        args = [v(self._dims.ctypes.data), v(wsol.ctypes.data), v(vU.ctypes.data), v(RUi.ctypes.data),
+                v(self._vS.ctypes.data), self._sigma, v(xi.ctypes.data), v(St.ctypes.data), v(Xb.ctypes.data),
+                v(Ub.ctypes.data), v(lam.ctypes.data), v(self._shift.ctypes.data), v(self._blk.ctypes.data),
+                v(u_prev.ctypes.data), v(self._lim.ctypes.data), v(U.ctypes.data), v(sense.ctypes.data),
+                v(self._out.ctypes.data), v(self._p.ctypes.data)]
+        call = functools.partial(self._fn, *args)
+        call.keep = (wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev, U, sense)
+        return call
 
-    def __call__(self, wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev):
-        """``(U, sense, slack)`` with ``Xb``, ``Ub`` shifted in place, or ``None`` (the plan breaks a limit)."""
-        U = np.empty((self._N, 4))
-        sense = np.empty(self._m, dtype=np.intc)
-        rc = self._fn(self._dims.ctypes.data, wsol.ctypes.data, vU.ctypes.data, RUi.ctypes.data, self._vS.ctypes.data,
-                      self._sigma, xi.ctypes.data, St.ctypes.data, Xb.ctypes.data, Ub.ctypes.data, lam.ctypes.data,
-                      self._shift.ctypes.data, self._blk.ctypes.data, u_prev.ctypes.data, self._lim.ctypes.data,
-                      U.ctypes.data, sense.ctypes.data, self._out.ctypes.data, self._p.ctypes.data)
-        if rc != 0:
-            return None
-        return U, sense, float(self._out[0])
+    @property
+    def slack(self):
+        """The largest slack of the last plan kept by a bound call (>= 0)."""
+        return float(self._out[0])
 
 
 def finisher(dims, vS, sigma, shift_rows, blk, limits):
@@ -555,8 +558,7 @@ def finisher(dims, vS, sigma, shift_rows, blk, limits):
     Returns
     -------
     callable or None
-        ``f(wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev) -> (U, sense, slack)`` or ``None`` when the plan breaks a
-        limit (check ``f.usable(...)`` first).
+        ``f.bind(wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev, U, sense)``: a call on one member's arrays.
     """
     if os.environ.get("MIMO_CMP_NO_COMPILE", "").strip() not in ("", "0"):
         return None
@@ -605,9 +607,9 @@ def condenser(N, nx, w, cu, k, blk):
     Returns
     -------
     callable or None
-        ``c(St, A, Fx, Xb, Ub, input_disturbance)`` (check ``c.usable(St, A, B, Fx, Xb, Ub)`` first): the
-        additive rows computed from the stages' next states ``Fx``, the trajectory ``Xb, Ub`` and the
-        disturbance model, then the recursion; ``c.source`` describes the library.
+        ``c.bind(St, Xb, Ub, Fx, J, input_disturbance)``: a call on one member's arrays (the additive rows from
+        the stages' next states ``Fx``, the trajectory ``Xb, Ub`` and the disturbance model, then the recursion);
+        ``c.source`` describes the library.
     """
     if os.environ.get("MIMO_CMP_NO_COMPILE", "").strip() not in ("", "0"):
         return None

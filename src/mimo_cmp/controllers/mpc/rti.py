@@ -254,8 +254,8 @@ class RTIStepInfo(LoopedStepInfo):
 class _Member:
     """Per-run state: estimator, linearisation trajectory, prepared QP, last plan, warm start."""
 
-    __slots__ = ("M", "Psi", "St", "Ub", "Xb", "age", "ekf", "last_qp", "pending", "plan", "prep", "r_adm", "r_key",
-                 "r_last", "sense", "settled", "since_change", "slack", "t_feedback", "t_prep", "u_prev")
+    __slots__ = ("M", "Psi", "St", "Ub", "Xb", "age", "ekf", "kern", "last_qp", "pending", "plan", "prep", "r_adm",
+                 "r_key", "r_last", "sense", "settled", "since_change", "slack", "t_feedback", "t_prep", "u_prev")
 
     def __init__(self):
         self.plan, self.age, self.sense, self.prep, self.slack = None, 0, None, None, np.nan
@@ -263,6 +263,7 @@ class _Member:
         self.r_last, self.since_change = None, np.full(N_U, np.inf)
         self.r_key, self.r_adm, self.settled = None, None, False  # the last set pressures (bytes), their targets
         self.St = self.M = self.last_qp = None
+        self.kern = None  # the compiled kernels bound to this member's arrays (RTINMPC._bind)
         self.t_feedback = self.t_prep = 0.0
 
 
@@ -607,7 +608,6 @@ class RTINMPC(LoopedController):
         else:
             Xb[0] = ekf.x_prior
         db = ekf.d_prior
-        Fx, A, B = self._eval.evaluate(Xb[:N], Ub + db if pm.disturbance == "input" else Ub)
         # condensed sensitivities, transposed: X_j - Xb_j = St[j]' [dx0; dd; 1; U] (multiple-shooting gaps included)
         if m.St is None:
             m.St = np.zeros((N + 1, w, nx))
@@ -615,24 +615,46 @@ class RTINMPC(LoopedController):
             m.M = np.zeros((self._m, self._n))
             m.M[:, nU:] = self._Ms
         St = m.St
-        cond = self._condense
-        if cond is not None and cond.usable(St, A, B, Fx, Xb, Ub):  # blocked: the additive rows and the recursion
-            cond(St, A, Fx, Xb, Ub, pm.disturbance == "input")     # in one call of compiled C (kernels)
-            if self._prep_compiled(m, St, Xb, db):
-                return
-        else:
-            self._condense_numpy(St, Fx, A, B, Xb, Ub)
+        k = m.kern
+        if k is None or k.Xb is not Xb or k.Ub is not Ub:  # (re)bound when the member's arrays were replaced
+            k = m.kern = self._bind(m)
+        if k is not None:  # blocked, compiled: the sensitivities, the condensing and the rest, three calls
+            self._eval.run(Xb[:N], Ub + db if pm.disturbance == "input" else Ub)
+            k.condense()
+            k.db[:] = db
+            k.up[:] = m.u_prev
+            rc = k.prepare()
+            if rc:
+                raise np.linalg.LinAlgError("condensed Hessian not positive definite (compiled preparation)" if rc == 1
+                                            else "Cholesky factor singular (compiled preparation)")
+            m.prep = k.prep
+            return
+        Fx, A, B = self._eval.evaluate(Xb[:N], Ub + db if pm.disturbance == "input" else Ub)
+        self._condense_numpy(St, Fx, A, B, Xb, Ub)
         self._prepare_numpy(m, St, Xb, db)
 
-    def _prep_compiled(self, m, St, Xb, db):
-        """The rest of the preparation as one call of compiled C (blocked, ``C = [I 0]``); False: not usable."""
-        prepk = self._prepk
-        if prepk is None or not prepk.usable(St, Xb, db, m.u_prev, m.M):
-            return False
-        c0, Cp, RUi = prepk(St, Xb, db, m.u_prev, m.M)
-        m.prep = {"M": m.M, "c0": c0, "Cp": Cp, "RUi": RUi, "RUi4": np.ascontiguousarray(RUi[:N_U]),
-                  "split": (self._nU, self._nU + self._m), "compiled": True}
-        return True
+    def _bind(self, m):
+        """The compiled kernels bound to member ``m``'s arrays, with its buffers (``None``: no kernels here).
+
+        The member's ``St``, ``M``, ``Xb`` and ``Ub`` are read and written in place; the QP data (``c0``, ``Cp``,
+        ``RUi``) and the plan are the member's buffers, overwritten every sample (``m.prep`` is this sample's)."""
+        if self._prepk is None or self._finish is None or self._condense is None or self._eval.buffers is None:
+            return None
+        N, nU, mr = self._N, self._nU, self._m
+        k = SimpleNamespace(Xb=m.Xb, Ub=m.Ub, db=np.zeros(N_U), up=np.zeros(N_U), up_fin=np.zeros(N_U),
+                            c0=np.empty(nU + 2 * mr), Cp=np.empty((nU + 2 * mr, self._nx + 2 * N_U)),
+                            RUi=np.zeros((nU, nU)), wsol=np.zeros(self._n), lam=np.zeros(mr), vU=np.zeros(nU),
+                            xi=np.zeros(self._nx + N_U), U=np.zeros((N, N_U)), sense=np.zeros(mr, dtype=np.intc))
+        Fx, J = self._eval.buffers
+        try:
+            k.condense = self._condense.bind(m.St, m.Xb, m.Ub, Fx, J, self.model.disturbance == "input")
+            k.prepare = self._prepk.bind(m.St, m.Xb, k.db, k.up, m.M, k.c0, k.Cp, k.RUi)
+            k.finish = self._finish.bind(k.wsol, k.vU, k.RUi, k.xi, m.St, m.Xb, m.Ub, k.lam, k.up_fin, k.U, k.sense)
+        except ValueError:  # arrays of another layout (not made here): NumPy
+            return None
+        k.prep = {"M": m.M, "c0": k.c0, "Cp": k.Cp, "RUi": k.RUi, "RUi4": k.RUi[:N_U], "split": (nU, nU + mr),
+                  "compiled": True}
+        return k
 
     def _condense_numpy(self, St, Fx, A, B, Xb, Ub):
         """The condensing in NumPy (a command per sample; or blocked without the compiled kernel)."""
@@ -812,15 +834,19 @@ class RTINMPC(LoopedController):
         t1 = time.perf_counter()
         # --- preparation of the next sample
         slack = np.nan
-        fin = self._finish if not fallback and prep.get("compiled") else None
-        if fin is not None and fin.usable(wsol, vU, prep["RUi"], xi, m.St, m.Xb, m.Ub, lam, m.u_prev):
+        k = m.kern
+        if not fallback and k is not None and prep is k.prep and k.Xb is m.Xb and k.Ub is m.Ub:
             # the plan, its limits, the full step and the shift in one call of compiled C (kernels.finisher)
-            done = fin(wsol, vU, prep["RUi"], xi, m.St, m.Xb, m.Ub, lam, m.u_prev)
-            if done is None:
+            k.wsol[:] = wsol
+            k.lam[:] = lam
+            k.vU[:] = vU
+            k.xi[:] = xi
+            k.up_fin[:] = m.u_prev
+            if k.finish():
                 fallback, status = True, "invalid_solution"
             else:
-                m.plan, m.sense, slack = done
-                m.age = 0
+                m.plan, m.sense, m.age = k.U, k.sense, 0
+                slack = self._finish.slack
         elif not fallback:
             z = prep["RUi"] @ (wsol[:nU] - vU)
             Z = z.reshape(-1, N_U)  # per block (move blocking) or per sample
