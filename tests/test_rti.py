@@ -556,6 +556,14 @@ def test_compiled_preparation_is_the_numpy_one(dh, monkeypatch):
         assert (m.kern is not None) == (prepk is not None)
         preps.append({k: np.array(v) for k, v in m.prep.items() if k not in ("split", "compiled")})
     c._prepk = compiled
+    # iterations at a fixed state (iterate rebinds the kernels to its own trajectory each time) agree too
+    x1 = m.ekf.x_prior.copy()
+    its = []
+    for prepk in (compiled, None):
+        c._prepk = prepk
+        its.append(c.iterate(x1, m.ekf.d_prior, m.u_prev, psi_to_kpa(np.array([1.5, 1.2, 1.4, 1.1])), iterations=3)[0])
+    c._prepk = compiled
+    np.testing.assert_allclose(its[0], its[1], rtol=0, atol=1e-9)
     for k in ("M", "c0", "Cp", "RUi", "RUi4"):
         a, b = preps[0][k], preps[1][k]
         assert a.shape == b.shape and np.array_equal(np.isfinite(a), np.isfinite(b)), k

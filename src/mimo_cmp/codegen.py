@@ -135,6 +135,17 @@ def _generate(f, name: str, folder: Path) -> Path:
     return folder / f"{name}.c"
 
 
+def _build(cc, flags, src, lib):
+    """Compile the C file ``src`` into the shared library ``lib`` (``RuntimeError`` with the compiler's message)."""
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    tmp_lib = lib.parent / f".{lib.stem}.{os.getpid()}.so"
+    proc = subprocess.run([cc, *flags, str(src), "-o", str(tmp_lib), "-lm"], capture_output=True, text=True,
+                          timeout=600)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{Path(cc).name} failed: {proc.stderr.strip()[-400:]}")
+    os.replace(tmp_lib, lib)  # atomic: parallel workers never load a half-written library
+
+
 def compile_function(f, *, name: str | None = None, flags=DEFAULT_FLAGS, force_vm: bool = False) -> CompiledFunction:
     """Compile a CasADi function to a shared library (cached), or fall back to the VM.
 
@@ -169,13 +180,7 @@ def compile_function(f, *, name: str | None = None, flags=DEFAULT_FLAGS, force_v
             folder = cache_dir() / key
             lib = folder / f"lib{name}.so"
             if not lib.is_file():
-                folder.mkdir(parents=True, exist_ok=True)
-                tmp_lib = folder / f".lib{name}.{os.getpid()}.so"
-                proc = subprocess.run([cc, *flags, str(src), "-o", str(tmp_lib), "-lm"], capture_output=True,
-                                      text=True, timeout=600)
-                if proc.returncode != 0:
-                    raise RuntimeError(f"{Path(cc).name} failed: {proc.stderr.strip()[-400:]}")
-                os.replace(tmp_lib, lib)  # atomic: parallel workers never load a half-written library
+                _build(cc, flags, src, lib)
                 compile_time = time.perf_counter() - t0
             else:
                 compile_time = 0.0
@@ -239,16 +244,10 @@ def compile_source(source: str, name: str, *, flags=DEFAULT_FLAGS) -> CompiledSo
         folder = cache_dir() / f"{name}_{key}"
         lib = folder / f"lib{name}.so"
         if not lib.is_file():
-            folder.mkdir(parents=True, exist_ok=True)
             with tempfile.TemporaryDirectory() as tmp:
                 src = Path(tmp) / f"{name}.c"
                 src.write_text(source)
-                tmp_lib = folder / f".lib{name}.{os.getpid()}.so"
-                proc = subprocess.run([cc, *flags, str(src), "-o", str(tmp_lib), "-lm"], capture_output=True,
-                                      text=True, timeout=600)
-                if proc.returncode != 0:
-                    raise RuntimeError(f"{Path(cc).name} failed: {proc.stderr.strip()[-400:]}")
-                os.replace(tmp_lib, lib)  # atomic: parallel workers never load a half-written library
+                _build(cc, flags, src, lib)
         return CompiledSource("compiled", cdll=ctypes.CDLL(str(lib)), library=lib, compiler=cc)
     except Exception as exc:  # noqa: BLE001 - any failure means no library, and says why
         return CompiledSource("none", reason=f"compilation failed ({type(exc).__name__}: {exc})", compiler=cc)

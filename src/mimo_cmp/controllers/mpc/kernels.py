@@ -102,6 +102,31 @@ typedef void (*dpotrf_t)(char *, int *, double *, int *, int *);
 typedef void (*dtrtri_t)(char *, char *, int *, double *, int *, int *);
 typedef void (*dtrmm_t)(char *, char *, char *, char *, int *, int *, double *, double *, int *, double *, int *);
 
+/* the least-distance rows' structure on a matrix of `cols` columns (row stride ld): from the commands' rows a
+   (nU, stride lda) and the outputs' rows y (nY = 4 N, stride ldy), the bounds' rows a, the rate rows a_i - a_{i-4}
+   (a_i for the first 4), the output rows y, the wall rows y_{4j+i} - y_{4j+i+1} twice (upper and lower limits) */
+static void rows(double *dst, int ld, int cols, const double *a, int lda, const double *y, int ldy, int nU, int N,
+                 int orate, int op, int odh, int odl)
+{
+    for (int i = 0; i < nU; ++i) {
+        const double *ai = a + (size_t) i * lda, *bi = i < 4 ? ai : a + (size_t) (i - 4) * lda;
+        double *row = dst + (size_t) i * ld, *rate = dst + (size_t) (orate + i) * ld;
+        for (int c = 0; c < cols; ++c) {
+            row[c] = ai[c];
+            rate[c] = i < 4 ? ai[c] : ai[c] - bi[c];
+        }
+    }
+    for (int r = 0; r < 4 * N; ++r)
+        memcpy(dst + (size_t) (op + r) * ld, y + (size_t) r * ldy, sizeof(double) * (size_t) cols);
+    for (int j = 0; j < N; ++j)
+        for (int i = 0; i < 3; ++i) {
+            double *hi = dst + (size_t) (odh + 3 * j + i) * ld, *lo = dst + (size_t) (odl + 3 * j + i) * ld;
+            const double *yi = y + (size_t) (4 * j + i) * ldy;
+            for (int c = 0; c < cols; ++c)
+                hi[c] = lo[c] = yi[c] - yi[c + ldy];
+        }
+}
+
 /* row-major C (M x Nc) = alpha op(A) op(B) + beta C, by the column-major dgemm on the transposes */
 static void mm(dgemm_t g, char ta, char tb, int M, int Nc, int K, double alpha, const double *A, int lda,
                const double *B, int ldb, double beta, double *C, int ldc)
@@ -226,45 +251,14 @@ int mimo_rti_prepare(const int *d, double **p, const int *inf_rows, void **fn)
         trmm(&L, &U, &T, &Nt, &nn, &yy, &one, HU, &nn, P, &nn);      /* P' := RUi' Gy' */
     }
     mm(gemm, 'N', 'N', nY, K, nU, 1.0, P, nU, V, K, 0.0, PV, K);
-    /* M (its first nU columns; the slacks' are constant): bounds, rate, outputs, walls (twice) */
-    for (int i = 0; i < nU; ++i) {
-        double *row = M + (size_t) i * n, *rate = M + (size_t) (orate + i) * n;
-        const double *a = RUi + (size_t) i * nU, *b = i < 4 ? a : RUi + (size_t) (i - 4) * nU;
-        for (int c = 0; c < nU; ++c) {
-            row[c] = a[c];
-            rate[c] = i < 4 ? a[c] : a[c] - b[c];
-        }
-    }
-    for (int r = 0; r < nY; ++r)
-        memcpy(M + (size_t) (op + r) * n, P + (size_t) r * nU, sizeof(double) * nU);
-    for (int j = 0; j < N; ++j)
-        for (int i = 0; i < 3; ++i) {
-            double *hi = M + (size_t) (odh + 3 * j + i) * n, *lo = M + (size_t) (odl + 3 * j + i) * n;
-            const double *a = P + (size_t) (4 * j + i) * nU;
-            for (int c = 0; c < nU; ++c)
-                hi[c] = lo[c] = a[c] - a[c + nU];
-        }
-    /* M v per unit [1, dx0, dd, r] (the rows' own values moved to the bounds) */
+    /* M (its first nU columns; the slacks' are constant), and M v per unit [1, dx0, dd, r] (the output rows'
+       own values moved to the bounds; the slacks' bound rows zero) */
+    rows(M, n, nU, RUi, nU, P, nU, nU, N, orate, op, odh, odl);
     for (int r = 0; r < nY; ++r)
         for (int k = 0; k < kc; ++k)
             PV[(size_t) r * K + k] -= Yc[(size_t) r * kc + k];
-    for (int i = 0; i < nU; ++i) {
-        const double *a = RV + (size_t) i * K, *b = i < 4 ? a : RV + (size_t) (i - 4) * K;
-        double *row = MV + (size_t) i * K, *rate = MV + (size_t) (orate + i) * K;
-        for (int k = 0; k < K; ++k) {
-            row[k] = a[k];
-            rate[k] = i < 4 ? a[k] : a[k] - b[k];
-        }
-    }
+    rows(MV, K, K, RV, K, PV, K, nU, N, orate, op, odh, odl);
     memset(MV + (size_t) nU * K, 0, sizeof(double) * (size_t) (n - nU) * K);
-    memcpy(MV + (size_t) op * K, PV, sizeof(double) * (size_t) nY * K);
-    for (int j = 0; j < N; ++j)
-        for (int i = 0; i < 3; ++i) {
-            double *hi = MV + (size_t) (odh + 3 * j + i) * K, *lo = MV + (size_t) (odl + 3 * j + i) * K;
-            const double *a = PV + (size_t) (4 * j + i) * K;
-            for (int k = 0; k < K; ++k)
-                hi[k] = lo[k] = a[k] - a[k + K];
-        }
     for (int r = 0; r < m; ++r)
         MV[(size_t) r * K] += MsvS[r];
     /* [v; du; dl] = the constant bounds + M v, per unit [1, dx0, dd, r]: c0 (column 1), Cp (the rest) */
@@ -481,15 +475,7 @@ def preparer(dims, consts, inf_rows):
     callable or None
         ``p.bind(St, Xb, db, u_prev, M, c0, Cp, RUi)``: a call on one member's arrays.
     """
-    if os.environ.get("MIMO_CMP_NO_COMPILE", "").strip() not in ("", "0"):
-        return None
-    lib, fns = _library()
-    if fns is None:
-        return None
-    try:
-        return _Preparer(fns[1], lib, dims, consts, inf_rows)
-    except (KeyError, AttributeError, ImportError):
-        return None
+    return _make(1, _Preparer, dims, consts, inf_rows)
 
 
 class _Finisher:
@@ -560,14 +546,20 @@ def finisher(dims, vS, sigma, shift_rows, blk, limits):
     callable or None
         ``f.bind(wsol, vU, RUi, xi, St, Xb, Ub, lam, u_prev, U, sense)``: a call on one member's arrays.
     """
+    return _make(2, _Finisher, dims, vS, sigma, shift_rows, blk, limits)
+
+
+def _make(slot, cls, *args):
+    """``cls(function, library, *args)`` on the library's C function number ``slot``, or ``None`` (compiling
+    disabled or impossible here, or SciPy without the BLAS pointer)."""
     if os.environ.get("MIMO_CMP_NO_COMPILE", "").strip() not in ("", "0"):
         return None
     lib, fns = _library()
     if fns is None:
         return None
     try:
-        return _Finisher(fns[2], lib, dims, vS, sigma, shift_rows, blk, limits)
-    except ValueError:
+        return cls(fns[slot], lib, *args)
+    except (KeyError, AttributeError, ImportError, ValueError):
         return None
 
 
@@ -611,15 +603,7 @@ def condenser(N, nx, w, cu, k, blk):
         the stages' next states ``Fx``, the trajectory ``Xb, Ub`` and the disturbance model, then the recursion);
         ``c.source`` describes the library.
     """
-    if os.environ.get("MIMO_CMP_NO_COMPILE", "").strip() not in ("", "0"):
-        return None
-    lib, fns = _library()
-    if fns is None:
-        return None
-    try:
-        return _Condenser(fns[0], lib, N, nx, w, cu, k, blk)
-    except (KeyError, AttributeError, ImportError):
-        return None
+    return _make(0, _Condenser, N, nx, w, cu, k, blk)
 
 
 def describe(c, p=None) -> dict:

@@ -173,8 +173,9 @@ DEFAULT_HOLD_MIN_STEP = psi_to_kpa(0.4)
 #: 15-23 % higher (supply drop 0.0212, leak 0.0019, pad load 0.0392 psi s; comparison judge, seed 0)
 RTI_KF_Q_D = 1.0
 #: the default move blocks at the registered horizon (20 samples; :func:`default_move_blocks`): 7 blocks, 28 commands
-#: in the QP instead of 80. On the comparison's suite (seeds 0-2) every response time is the one without blocking, the
-#: coupling peaks and disturbance IAEs within 3 %; the step is about 20 % faster (``docs/mpc.md``)
+#: in the QP instead of 80. On the comparison's suite every response time is the one without blocking, the coupling
+#: peaks and disturbance IAEs within a few per cent (``docs/mpc.md``, table ``rti_blocking``); with the compiled
+#: kernels (:mod:`~mimo_cmp.controllers.mpc.kernels`) that it makes worthwhile, the step costs half as much
 RTI_MOVE_BLOCKS = (1, 1, 1, 2, 3, 5, 7)
 #: DAQP's constraint-state bits (warm start): active, and active at the lower bound
 _ACTIVE, _LOWER = 1, 2
