@@ -554,7 +554,7 @@ def test_compiled_preparation_is_the_numpy_one(dh, monkeypatch):
         m.Xb[:], m.Ub[:] = Xb0, Ub0
         c._prepare(m)
         assert (m.kern is not None) == (prepk is not None)
-        preps.append({k: np.array(v) for k, v in m.prep.items() if k not in ("split", "compiled")})
+        preps.append({k: np.array(v) for k, v in m.prep.items() if k != "split"})
     c._prepk = compiled
     # iterations at a fixed state (iterate rebinds the kernels to its own trajectory each time) agree too
     x1 = m.ekf.x_prior.copy()

@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import os
 
 import numpy as np
 
@@ -549,10 +548,18 @@ def finisher(dims, vS, sigma, shift_rows, blk, limits):
     return _make(2, _Finisher, dims, vS, sigma, shift_rows, blk, limits)
 
 
+def _disabled():
+    """No compiled kernels here: no C compiler, or ``MIMO_CMP_NO_COMPILE=1`` (:func:`mimo_cmp.codegen.compiler`,
+    read at every call, so the library cached by :func:`_library` is not used once compiling is disabled)."""
+    from mimo_cmp.codegen import compiler
+
+    return compiler() is None
+
+
 def _make(slot, cls, *args):
     """``cls(function, library, *args)`` on the library's C function number ``slot``, or ``None`` (compiling
     disabled or impossible here, or SciPy without the BLAS pointer)."""
-    if os.environ.get("MIMO_CMP_NO_COMPILE", "").strip() not in ("", "0"):
+    if _disabled():
         return None
     lib, fns = _library()
     if fns is None:
@@ -610,8 +617,8 @@ def describe(c, p=None) -> dict:
     """For manifests: how the preparation runs (``c`` from :func:`condenser`, ``p`` from :func:`preparer`, or
     ``None``): ``mode`` of the condensing, ``least_distance_form`` (the rest), the library and why not."""
     if c is None:
-        disabled = os.environ.get("MIMO_CMP_NO_COMPILE", "").strip() not in ("", "0")
-        why = "compiling disabled (MIMO_CMP_NO_COMPILE)" if disabled else (_library()[0].reason or "no compiled kernel")
+        why = "no C compiler, or compiling disabled (MIMO_CMP_NO_COMPILE)" if _disabled() else (
+            _library()[0].reason or "no compiled kernel")
         return {"mode": "numpy", "least_distance_form": "numpy", "reason": why}
     return {"mode": "compiled", "least_distance_form": "compiled" if p is not None else "numpy",
             **c.source.describe(), "blas": "scipy.linalg.cython_blas / cython_lapack (dgemm, dsyrk, dpotrf, dtrtri, "

@@ -431,7 +431,7 @@ class RTINMPC(LoopedController):
         blocks = self.blocks
         nb = N if blocks is None else len(blocks)
         nU = N_U * nb  # the QP's commands: one per block (move blocking) or per sample
-        self._N, self._nx, self._nU, self._nUf, self._n = N, nx, nU, nUf, nU + N_SLACK
+        self._N, self._nx, self._nU, self._n = N, nx, nU, nU + N_SLACK
         # move blocking: U = Tu Z (Tu: (nUf, nU), ones); the sample each block starts at, the block of each sample
         self._blocked = nb < N
         self._blk_of_sample = np.repeat(np.arange(nb), blocks) if self._blocked else np.arange(N)
@@ -591,8 +591,8 @@ class RTINMPC(LoopedController):
             ok = False
         if not ok:
             m.prep, m.sense, m.Psi = None, None, None
-            m.Xb = np.tile(m.ekf.x_prior, (self._N + 1, 1))
-            m.Ub = np.tile(m.u_prev, (self._N, 1))
+            m.Xb[:] = m.ekf.x_prior  # (in place: the kernels stay bound to the member's arrays)
+            m.Ub[:] = m.u_prev
 
     def _prepare(self, m):
         """Linearise along ``m.Xb, m.Ub`` (first state: the estimator's prediction), condense, factorise.
@@ -653,8 +653,7 @@ class RTINMPC(LoopedController):
             k.finish = self._finish.bind(k.wsol, k.vU, k.RUi, k.xi, m.St, m.Xb, m.Ub, k.lam, k.up_fin, k.U, k.sense)
         except ValueError:  # arrays of another layout (not made here): NumPy
             return None
-        k.prep = {"M": m.M, "c0": k.c0, "Cp": k.Cp, "RUi": k.RUi, "RUi4": k.RUi[:N_U], "split": (nU, nU + mr),
-                  "compiled": True}
+        k.prep = {"M": m.M, "c0": k.c0, "Cp": k.Cp, "RUi": k.RUi, "RUi4": k.RUi[:N_U], "split": (nU, nU + mr)}
         return k
 
     def _condense_numpy(self, St, Fx, A, B, Xb, Ub):
@@ -867,8 +866,8 @@ class RTINMPC(LoopedController):
                 m.sense = sense[self._shift_rows].astype(np.intc)
         if fallback:
             m.sense = None
-            m.Xb = np.vstack([m.Xb[1:], m.Xb[-1:]])
-            m.Ub = np.vstack([m.Ub[1:], m.Ub[-1:]])
+            m.Xb[:-1] = m.Xb[1:]  # shifted by one sample, the last stage repeated (in place, as above)
+            m.Ub[:-1] = m.Ub[1:]
         if self.delay:  # the valves get the oldest pending command this sample; u joins the queue
             m.pending.append(u)
             ekf.predict(m.pending.popleft())
@@ -984,7 +983,7 @@ class RTINMPC(LoopedController):
             step = float(np.max(np.abs(U_full - m.Ub)))
             U = m.Ub + step_size * (U_full - m.Ub)
             X = m.Xb + step_size * (X_full - m.Xb)
-            m.Xb, m.Ub = X.copy(), U.copy()
+            m.Xb[:], m.Ub[:] = X, U
             act = lam != 0.0
             m.sense = (np.where(act, _ACTIVE, 0) | np.where(lam < 0.0, _LOWER, 0)).astype(np.intc)
             if step <= tol:
