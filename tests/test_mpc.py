@@ -565,3 +565,14 @@ def test_numpy_tail_without_a_compiler(monkeypatch, default_plant, lin_model):
     # the runs by 1.1e-3 V after that; replayed, the tails agree to 5.3e-15 V
     np.testing.assert_array_equal(_replay(ref, b.y, b.r), b.u)  # the replay is the run
     assert np.max(np.abs(_replay(c, b.y, b.r) - b.u)) < 1e-9
+
+
+def test_speed_table_times_the_step_around_the_solve(default_plant):
+    """The speed table's step (the controller's ``step`` call) contains its solve, every row has the machine's
+    speed index of its run."""
+    df, settings = bench.speed_table(default_plant, horizons=(8,), backends=("daqp", "osqp"), duration=0.3,
+                                     log=lambda *_: None)
+    assert list(df.backend) == ["daqp", "osqp"]
+    assert (df.step_median_us >= df.solve_median_us).all() and (df.step_over_solve >= 1.0).all()
+    assert (df.reference_us > 0).all() and np.isfinite(df.reference_us).all()
+    assert (df.n_not_ok == 0).all() and (df.n_steps == 30).all()

@@ -109,7 +109,9 @@ def parse_backend_spec(spec):
 
 class _Recorder(Controller):
     """Delegates to a controller and keeps ``info.solve_time``, statuses, the two phases of a real-time NMPC
-    (``feedback_time``, ``preparation_time``, NaN for others) and the CPU time of every step."""
+    (``feedback_time``, ``preparation_time``, NaN for others), the wall time of every step (``perf_counter`` around
+    the controller's ``step`` alone: the recorder's own bookkeeping, and its CPU clock, a system call of a
+    microsecond or more, are outside it) and its CPU time."""
 
     def __init__(self, inner):
         super().__init__(dt=inner.dt, u_min=inner.u_min, u_max=inner.u_max)
@@ -118,7 +120,7 @@ class _Recorder(Controller):
         self._clear()
 
     def _clear(self):
-        self.solve_times, self.statuses, self.iterations = [], [], []
+        self.solve_times, self.statuses, self.iterations, self.step_times = [], [], [], []
         self.feedback_times, self.preparation_times, self.cpu_times = [], [], []
 
     def reset(self, *, y0=None, u0=None):
@@ -127,8 +129,11 @@ class _Recorder(Controller):
 
     def step(self, y, r):
         c0 = time.thread_time()
+        t0 = time.perf_counter()
         u = self.inner.step(y, r)
+        t1 = time.perf_counter()
         self.cpu_times.append(time.thread_time() - c0)
+        self.step_times.append(t1 - t0)
         self._info = self.inner.info
         self.solve_times.append(self._info.solve_time)
         self.statuses.append(self._info.status)
@@ -144,7 +149,7 @@ class _Recorder(Controller):
 def _row(be, N, rec, res, run_sc):
     """One row of the speed table from a recorded closed-loop run (the first step, with the setup, left out)."""
     st = np.array(rec.solve_times[1:]) * 1e6
-    full = res.step_time[1:] * 1e6
+    full = np.array(rec.step_times[1:]) * 1e6
     cpu = np.array(rec.cpu_times[1:]) * 1e6
     fb = np.array(rec.feedback_times[1:]) * 1e6
     pr = np.array(rec.preparation_times[1:]) * 1e6
@@ -165,6 +170,13 @@ def _row(be, N, rec, res, run_sc):
     }
 
 
+def _reference_us():
+    """:func:`mimo_cmp.evaluation.realtime.reference_us` (50 repetitions): the machine's speed index now, us."""
+    from mimo_cmp.evaluation.realtime import reference_us
+
+    return reference_us(50)
+
+
 def speed_table(plant, *, horizons=HORIZONS, backends=BACKENDS, duration=4.0, nmpc_duration=0.5,
                 nmpc_max_horizon=20, seed=0, design_model="linearised", log=print):
     """Per-step times of every backend at every horizon (one closed-loop run each).
@@ -172,7 +184,10 @@ def speed_table(plant, *, horizons=HORIZONS, backends=BACKENDS, duration=4.0, nm
     The NMPC and do-mpc run :func:`nmpc_scenario` / a short :func:`speed_scenario` (their steps
     cost milliseconds); the real-time NMPC runs the speed scenario like the linear MPCs.
     ``ratio_to_osqp`` is the solve median over OSQP's at the same N; ``step_ratio_to_daqp``
-    the whole-step median over the DAQP linear MPC's at the same N, in the same run.
+    the whole-step median over the DAQP linear MPC's at the same N, in the same run. ``step_*``: the controller's
+    ``step`` call (:class:`_Recorder`); ``reference_us``: the machine's speed index
+    (:func:`~mimo_cmp.evaluation.realtime.reference_us`) just before each run (this 2-core machine's speed moves
+    by up to 2x within minutes: compare rows of one run, or normalise by it).
     """
     import pandas as pd
 
@@ -213,6 +228,7 @@ def speed_table(plant, *, horizons=HORIZONS, backends=BACKENDS, duration=4.0, nm
                 log(f"  skip {be}: {exc}")
                 continue
             rec = _Recorder(ctrl)
+            ref_us = _reference_us()  # the machine's speed just before this run
             # the NLP is slow: a shorter run (the profile transient) is enough to time it
             if be == "nmpc":
                 run_sc = nmpc_scenario(min(duration, nmpc_duration), seed)
@@ -225,7 +241,7 @@ def speed_table(plant, *, horizons=HORIZONS, backends=BACKENDS, duration=4.0, nm
             settings[be] = hp.get("solver_settings", hp.get("ipopt_options"))
             if be == RTI_BACKEND:
                 settings[be] = {"daqp": hp["solver_settings"], "sensitivities": ctrl.design_info()["sensitivities"]}
-            rows.append(_row(be, N, rec, res, run_sc))
+            rows.append({**_row(be, N, rec, res, run_sc), "reference_us": ref_us})
             log(f"  N={N} {be}: median {rows[-1]['solve_median_us']:.0f} us, p99 {rows[-1]['solve_p99_us']:.0f} us")
     df = pd.DataFrame(rows)
     ref = df[df.backend == "osqp"].set_index("N")["solve_median_us"] if (df.backend == "osqp").any() else {}

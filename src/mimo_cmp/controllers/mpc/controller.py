@@ -133,7 +133,7 @@ class _Member:
     last command ``u_prev`` live in it), ``buf`` the output of its product.
     """
 
-    __slots__ = ("v", "buf", "xa", "u_prev", "_z", "_plan", "_op", "plan_age", "backend", "attached", "raw")
+    __slots__ = ("v", "buf", "xa", "u_prev", "_z", "_plan", "_op", "plan_age", "backend", "attached", "raw", "kern")
 
     def __init__(self, u_op_tiled=None, N=0):
         self.v = self.buf = self.xa = self.u_prev = None
@@ -143,6 +143,7 @@ class _Member:
         self.backend = None
         self.attached = None  # the backend that reads its vectors from ``buf`` (None: none yet)
         self.raw = None  # the compiled tail of the step (mimo_cmp.codegen.RawCall), if any
+        self.kern = None  # the compiled step (kernels.linear_stepper, DAQP's C interface), if any
 
     @property
     def plan(self):
@@ -381,7 +382,22 @@ class MPC(LoopedController):
         }
 
     def design_info(self) -> dict:
-        return {"formulation": f"{self.qp_form} QP, 4N commands + 10 horizon-wide slacks (exact L-inf penalty)"}
+        """The formulation, how the solver is called (``solver_interface``: DAQP's ``"c_api"`` or ``"python"``, the
+        backend's :meth:`describe`) and how a held-reference step runs (``step``: one compiled call, the compiled
+        tail after the solve, or NumPy throughout; ``None`` before :meth:`design`)."""
+        be = make_backend(self.backend_name, self.solver_settings).describe()
+        step = None
+        if self._designed():
+            step = "numpy"
+            if self._post is not None:
+                step = "compiled tail"
+                if be.get("interface") == "c_api" and self._layout is not None:
+                    from mimo_cmp.controllers.mpc import kernels
+
+                    if kernels.linear_stepper() is not None:
+                        step = "compiled step (the product, DAQP's C functions and the tail in one call)"
+        return {"formulation": f"{self.qp_form} QP, 4N commands + 10 horizon-wide slacks (exact L-inf penalty)",
+                "solver_interface": be.get("interface", "python"), "step": step}
 
     def _designed(self) -> bool:
         return self.form is not None
@@ -471,11 +487,32 @@ class MPC(LoopedController):
         v, buf = m.v, m.buf
         v[iy] = y
         v[ir] = r
-        # 1. measurement update, the held target's margins and the held QP vectors: one product
-        np.dot(self._W, v, out=buf)
-        xa = buf[:na]
         be = m.backend
-        if m.attached is be and self._preview is None and self._held_fast_ok(r, buf):
+        kern = m.kern
+        rc = kern() if kern is not None and self._preview is None else -1
+        if rc < 0:
+            # 1. measurement update, the held target's margins and the held QP vectors: one product
+            np.dot(self._W, v, out=buf)
+        xa = buf[:na]
+        if rc == 0 or rc == 2 or rc == 3:
+            # 1.-3. (and 4.-5. if rc == 0) in one compiled call: the product, the margins, DAQP through its C
+            # functions, z and the tail; the same arithmetic as the lines below
+            raw = m.raw
+            if rc == 0:
+                aux = raw.outputs[1]
+                if math.isfinite(aux[5]) and (self._exact or aux[10] <= _CHECK_TOL):  # (else: as below)
+                    out = kern.out
+                    m.keep(raw.inputs[0].copy())
+                    m.plan_age = 0
+                    self.counters["ok"] += 1
+                    return MemberStep(aux[:N_U], "ok", False, int(out[1]), float(out[0]), float(aux[4]), False,
+                                      aux[6:6 + N_U] > 0.5)
+            elif rc == 3:
+                raise RuntimeError("the compiled function returned an error")
+            clipped = False
+            out = kern.out
+            res = be.result_of(int(out[2]), int(out[1]), float(out[0]), raw.inputs[0].copy() if rc == 0 else None)
+        elif m.attached is be and self._preview is None and self._held_fast_ok(r, buf):
             # 2.-3. held, admissible reference: the vectors are already where the backend reads them
             clipped = False
             try:  # solve_attached() without its extra call level (a solver crash becomes "error" all the same)
@@ -503,13 +540,15 @@ class MPC(LoopedController):
                     and type(be).attach is not QPBackend.attach):
                 be.attach(buf[self._i_vec:])  # from the next step on, the backend reads the product's rows
                 m.attached = be
+                m.kern = self._bind_step(m)
         status = res.status
         z = res.z
         raw = m.raw
         if raw is not None and status in USABLE and z is not None and z.shape[0] == self.qp.n:
             # 4.-5. the compiled tail: clipped command, time update, slack and checks in one call
-            raw.inputs[0][:] = z
-            raw()
+            if rc != 0:  # (done by the compiled step)
+                raw.inputs[0][:] = z
+                raw()
             aux = raw.outputs[1]
             # the sum of z finite (a NaN or inf anywhere is garbage); an inexact solver's plan inside the limits
             if math.isfinite(aux[5]) and (self._exact or aux[10] <= _CHECK_TOL):
@@ -550,6 +589,20 @@ class MPC(LoopedController):
         np.dot(self._T, buf[:na + 5], out=m.xa)
         m.u_prev[:] = slot
         return MemberStep(slot, status, fallback, res.iterations, res.solve_time, slack, clipped)
+
+    def _bind_step(self, m):
+        """The compiled step for member ``m`` (:func:`~mimo_cmp.controllers.mpc.kernels.linear_stepper`), or ``None``:
+        the backend is not DAQP on its C interface (``DAQPBackend.interface``), there is no compiled tail, or no
+        compiler."""
+        ws = getattr(m.backend, "c_workspace", None)
+        if ws is None or m.raw is None:
+            return None
+        from mimo_cmp.controllers.mpc import kernels
+
+        stepper = kernels.linear_stepper()
+        if stepper is None:
+            return None
+        return stepper.bind(self._W, m.v, m.buf, self._i_margin, self._i_vec, m.backend._Rinv, ws, m.raw)
 
     def _held_fast_ok(self, r, buf):
         """:meth:`_held_target_ok` from the margins the step's product computed (one ``min``)."""

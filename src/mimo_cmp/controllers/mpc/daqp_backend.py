@@ -15,6 +15,11 @@ the vectors, :meth:`DAQPBackend.vector_layout`). DAQP then only copies the bound
 the same problem (the same active-set iterations on the same LDP), and the solution is
 ``z = R^-1 w - H^-1 g``. ``ldp=False``: DAQP is given the QP (``H``, ``g``, ``A``) as before.
 
+In LDP mode DAQP's C functions are called directly (:mod:`~mimo_cmp.controllers.mpc.daqp_capi`: the calls
+``daqp.Model`` makes, without its Python wrapper; the same bits), and the linear MPC's step on a held reference
+is one compiled call (:func:`~mimo_cmp.controllers.mpc.kernels.linear_stepper`: the product, DAQP, ``z`` and the
+tail). Where the C interface is unavailable, ``daqp.Model`` (:attr:`DAQPBackend.interface` says which).
+
 A QP whose matrices change every step (the re-linearised MPC, :meth:`DAQPBackend.set_matrices`)
 is solved by one ``daqp.solve`` call per step, warm-started from the previous active set.
 Missing bounds are written as ``±1e30``.
@@ -27,6 +32,7 @@ import time
 import numpy as np
 import scipy.linalg
 
+from mimo_cmp.controllers.mpc import daqp_capi
 from mimo_cmp.controllers.mpc.backends import QPBackend, SolveResult, _flag, _int, _real
 
 #: DAQP's stand-in for an infinite bound
@@ -53,6 +59,17 @@ class DAQPBackend(QPBackend):
               "eps_prox": _real(), "eta_prox": _real(lo=0.0, lo_open=True), "time_limit": _real(lo=0.0),
               "ldp": _flag}
     EXACT = True
+
+    @property
+    def interface(self):
+        """How DAQP is called: ``"c_api"`` (least-distance mode, DAQP's C functions directly:
+        :mod:`~mimo_cmp.controllers.mpc.daqp_capi`; the same solves as through ``daqp.Model``) or ``"python"``
+        (``daqp.Model`` and ``daqp.solve``: QP mode, or the C interface unavailable here)."""
+        return "c_api" if self.settings["ldp"] and daqp_capi.unavailable() is None else "python"
+
+    def describe(self) -> dict:
+        return {**super().describe(), "interface": self.interface,
+                "interface_reason": daqp_capi.unavailable() if self.settings["ldp"] else "QP mode"}
 
     # --- the least-distance form -------------------------------------------------------
     @staticmethod
@@ -120,15 +137,24 @@ class DAQPBackend(QPBackend):
         self._bu = np.where(np.isfinite(np.concatenate([form.ubx, uba])), np.concatenate([form.ubx, uba]), _BIG)
         self._bl = np.where(np.isfinite(np.concatenate([form.lbx, lba])), np.concatenate([form.lbx, lba]), -_BIG)
         self._fin_u, self._fin_l = self._bu < _BIG, self._bl > -_BIG
-        self._model = daqp.Model()
+        self._model = self._cws = self._attached_bounds = None
         if self._ldp is not None:
             Rinv, Hinv, Abar = self._ldp
             self._Rinv = np.ascontiguousarray(Rinv)
             self._AH = np.ascontiguousarray(Abar @ Hinv)
             bu, bl, self._hg = self._ldp_bounds(g)
-            flag, _ = self._model.setup(H=np.eye(n), f=None, A=np.ascontiguousarray(Abar @ Rinv), bupper=bu.copy(),
-                                        blower=bl.copy())
+            M = np.ascontiguousarray(Abar @ Rinv)
+            if self.interface == "c_api":
+                # DAQP's C functions called directly: the calls daqp.Model makes, without its wrapper
+                self._cws = daqp_capi.LDPWorkspace(M, bu, bl, settings)
+                self._cws.point(*self._cws._bounds)
+                self._H = self._A = None
+                self._lam = None
+                return
+            self._model = daqp.Model()
+            flag, _ = self._model.setup(H=np.eye(n), f=None, A=M, bupper=bu.copy(), blower=bl.copy())
         else:
+            self._model = daqp.Model()
             flag, _ = self._model.setup(np.ascontiguousarray(form.H), np.ascontiguousarray(g),
                                         np.ascontiguousarray(form.Acon), self._bu.copy(), self._bl.copy())
         if flag < 0:
@@ -144,27 +170,50 @@ class DAQPBackend(QPBackend):
         bl = np.where(self._fin_l, self._bl + shift, -_BIG)
         return bu, bl, self._AH[:self._n] @ g
 
+    @property
+    def c_workspace(self):
+        """DAQP's least-distance workspace on its C interface (:class:`~mimo_cmp.controllers.mpc.daqp_capi.
+        LDPWorkspace`) once set up and attached to a buffer, else ``None``."""
+        return self._cws if getattr(self, "_attached_bounds", None) is not None else None
+
+    @staticmethod
+    def result_of(flag, iterations, seconds, z):
+        """The :class:`SolveResult` of a solve made by compiled code: DAQP's exit ``flag``, its ``iterations``, the
+        time, and ``z`` (used only if the flag is a success)."""
+        status = _EXIT.get(flag, "error")
+        return SolveResult(z if status == "ok" else None, status, iterations, seconds,
+                           "" if flag == 1 else f"exitflag {flag}")
+
     # --- solves ------------------------------------------------------------------------
     def attach(self, buffer):
         n, nb = self._n, self._n + self._m
         if self._ldp is not None:
             self._bu_v, self._bl_v, self._hg_v = buffer[:nb], buffer[nb:2 * nb], buffer[2 * nb:2 * nb + n]
+            if self._cws is not None:
+                self._attached_bounds = (self._bu_v, self._bl_v)
+                self._cws.point(self._bu_v, self._bl_v)
         else:
             self._f_v, self._bu_v, self._bl_v = buffer[:n], buffer[n:n + nb], buffer[n + nb:n + 2 * nb]
 
     def _solve_attached(self):
         t0 = time.perf_counter()
-        if self._ldp is not None:
+        if self._cws is not None:
+            flag, iters = self._cws.solve()
+            z = self._Rinv @ self._cws.w
+            z -= self._hg_v
+        elif self._ldp is not None:
             self._model.update(bupper=self._bu_v, blower=self._bl_v)
             w, _, flag, info = self._model.solve()
+            iters = info["iterations"]
             z = self._Rinv @ w
             z -= self._hg_v
         else:
             self._model.update(f=self._f_v, bupper=self._bu_v, blower=self._bl_v)
             z, _, flag, info = self._model.solve()
+            iters = info["iterations"]
         dt = time.perf_counter() - t0
         status = _EXIT.get(int(flag), "error")
-        return SolveResult(z if status == "ok" else None, status, int(info["iterations"]), dt,
+        return SolveResult(z if status == "ok" else None, status, int(iters), dt,
                            "" if flag == 1 else f"exitflag {flag}")
 
     def _solve(self, g, lba, uba):
@@ -176,18 +225,27 @@ class DAQPBackend(QPBackend):
             return self._solve_oneshot(g, t0)
         np.minimum(uba, _BIG, out=self._bu[n:])
         np.maximum(lba, -_BIG, out=self._bl[n:])
-        if self._ldp is not None:
+        if self._cws is not None:
+            bu, bl, hg = self._ldp_bounds(g)
+            self._cws.point(bu, bl)
+            flag, iters = self._cws.solve()
+            x = self._Rinv @ self._cws.w - hg
+            if self._attached_bounds is not None:  # back to the attached buffer for the next in-place solve
+                self._cws.point(*self._attached_bounds)
+        elif self._ldp is not None:
             bu, bl, hg = self._ldp_bounds(g)
             self._model.update(bupper=bu, blower=bl)
             w, _, flag, info = self._model.solve()
+            iters = info.get("iterations", 0)
             x = self._Rinv @ w - hg
         else:
             self._model.update(f=g, bupper=self._bu, blower=self._bl)
             x, _, flag, info = self._model.solve()
+            iters = info.get("iterations", 0)
         dt = time.perf_counter() - t0
         status = _EXIT.get(int(flag), "error")
         z = x if status == "ok" else None
-        return SolveResult(z, status, int(info.get("iterations", 0)), dt, f"exitflag {flag}")
+        return SolveResult(z, status, int(iters), dt, f"exitflag {flag}")
 
     # --- a QP whose matrices change (the re-linearised MPC) -------------------------------
     def set_matrices(self, H=None, A=None):
