@@ -183,3 +183,43 @@ def test_the_reference_workload_is_a_positive_time_and_checks_its_input():
     assert all(0 < v < 1e6 for v in t)
     with pytest.raises((TypeError, ValueError), match="repeats"):
         reference_us(repeats=0)
+
+
+def test_timing_entries_are_the_named_scenarios_in_order_or_the_recipe():
+    from mimo_cmp.evaluation.realtime import TIMING_SCENARIOS, timing_entries
+
+    suite = S.suite(seed=0)
+    assert [e.name for e in timing_entries(suite)] == list(TIMING_SCENARIOS)
+    others = [e for e in suite if e.name not in TIMING_SCENARIOS]
+    assert [e.group for e in timing_entries(others)] == ["recipe"] or not any(e.group == "recipe" for e in others)
+    steps = [e for e in suite if e.group == "single"]
+    assert timing_entries(steps) == [steps[0]]
+
+
+def test_realtime_table_times_fresh_controllers_on_every_scenario_and_skips_hopeless_ones():
+    """Each controller is rebuilt and run on every timing scenario (the given, already run, objects untouched); the
+    p99 is its worst run's; one over twice the budget on a run is not run on the next."""
+    truth = Plant.default()
+    dh = design_head(truth)
+    entries = [S.single_chamber_step(1, 1.0, duration=1.5), S.uniform_step(1.0, duration=1.0)]
+    names = ["pi_paper_t2", "lqi"]
+    _, _, _, controllers = compare(names, entries, truth=truth, design=dh)
+    calls = {n: 0 for n in controllers}
+    for n, c in controllers.items():  # count the steps of the given objects (a rebuilt one has its class's step)
+        def counted(y, r, _n=n, _step=c.step):
+            calls[_n] += 1
+            return _step(y, r)
+        c.step = counted
+    scs = [e.scenario for e in entries]
+    rt = realtime_table(controllers, truth, dh, scs, dt=10.0)  # a 5 s budget: every one real-time
+    assert calls == {n: 0 for n in controllers}  # fresh controllers ran, not these
+    assert (rt["n_scenarios"] == 2).all() and (rt["n_steps"] == 149 + 99).all()
+    assert set(rt["worst_scenario"]) <= {e.name for e in entries} and rt["real_time"].all()
+    rt = realtime_table(controllers, truth, dh, scs, dt=1e-9)  # a budget no step meets: one run each
+    assert (rt["n_scenarios"] == 1).all() and (rt["n_steps"] == 149).all() and not rt["real_time"].any()
+    assert (rt["worst_scenario"] == entries[0].name).all()
+    warm = realtime_table(controllers, truth, dh, scs[:1], fresh=False)
+    assert calls == {n: 150 for n in controllers}  # fresh=False: the given objects ran
+    assert (warm["n_scenarios"] == 1).all()
+    with pytest.raises(ValueError, match="at least one timing scenario"):
+        realtime_table(controllers, truth, dh, [])

@@ -1,12 +1,16 @@
 """Compute time in the verdict: which controller can run on a real head at its sample time.
 
-Every controller's per-step compute time is measured on one run (batch of one, as a real
-head runs it), on the suite's recipe (ramps, a profile change and holds: the transients
-that cost a solver iterations, and the holds where warm starts help). A controller is
+Every controller's per-step compute time is measured on runs of a batch of one, as a real head
+runs it, of a freshly built and designed controller (what a head starts with: work a controller
+defers to its first samples, such as a gain schedule designing its grid points when first needed, is
+counted), on the scenarios of :data:`TIMING_SCENARIOS` in order: the suite's recipe (ramps, a profile
+change and holds: the transients that cost a solver iterations, and the holds where warm starts
+help), the wall-limited profile (the limits active through a transient) and a sensor dropout (a
+reading that jumps to zero and back: the longest solves of the first-order solvers). A controller is
 *real-time* at the sample time ``dt`` when the 99th percentile of its step time is under
 :data:`BUDGET_FRACTION` of ``dt`` (half the 10 ms sample, leaving the other half for I/O:
-reading the sensors, writing the D/A, the field bus). The first step (solver set-up) is
-not counted.
+reading the sensors, writing the D/A, the field bus) on every one of those runs (the worst one's p99
+is the table's). The first step of each run (solver set-up) is not counted.
 
 The times depend on the machine and on what else runs on it: they are reported in
 ``realtime.csv`` with the machine's load, never in the deterministic tables, and the
@@ -34,11 +38,39 @@ from mimo_cmp.evaluation.ranking import PRIMARY
 from mimo_cmp.evaluation.table import controller_rows, told, wall_limit_needed
 from mimo_cmp.sim.simulator import simulate
 
-__all__ = ["BUDGET_FRACTION", "TOLD_DELAY_SUFFIX", "step_times", "reference_us", "realtime_table", "best_realtime",
-           "verdict_by_speed", "latency_rows"]
+__all__ = ["BUDGET_FRACTION", "TIMING_SCENARIOS", "TOLD_DELAY_SUFFIX", "step_times", "reference_us", "realtime_table",
+           "best_realtime", "verdict_by_speed", "latency_rows", "timing_entries"]
 
 #: a controller is real-time when its p99 step time is under this fraction of the sample time
 BUDGET_FRACTION = 0.5
+#: the suite's scenarios the compute-time verdict times every controller on, in this order (those the suite has;
+#: :func:`timing_entries`): the recipe, the wall-limited profile, a sensor dropout. Before, only the recipe: on it the
+#: OSQP linear MPC's p99 was 1.5 ms, on the other two 7.3 and 18.8 ms (its ADMM iterating through active limits and a
+#: jumping reading); the gain-scheduled LQI, timed fresh, 37.6 ms on the recipe (its grid points designed when first
+#: needed), 0.21 ms once they were (``docs/results.md``)
+TIMING_SCENARIOS = ("recipe", "profile_wall_limit", "fault_sensor_dropout_c3")
+
+
+def timing_entries(entries):
+    """The entries of :data:`TIMING_SCENARIOS` among ``entries`` (SuiteScenario), in that order; if none of them is
+    there, the first recipe entry, else the first entry."""
+    by_name = {e.name: e for e in entries}
+    chosen = [by_name[n] for n in TIMING_SCENARIOS if n in by_name]
+    if not chosen:
+        chosen = [next((e for e in entries if e.group == "recipe"), entries[0])]
+    return chosen
+
+
+def _run_times(name, ctrl, truth, design, scenario):
+    """Step times (us) of one run of ``ctrl`` on ``scenario`` (told its wall limit), the first step left out."""
+    variant, _ = told(name, ctrl, wall_limit_needed(ctrl, [scenario]), design)
+    res = simulate(truth, variant, scenario, fuse="off")  # timed every sample, never inside the engine
+    return res.step_time[1:] * 1e6
+
+
+def _summary(st) -> dict:
+    return {"step_median_us": float(np.median(st)), "step_p99_us": float(np.percentile(st, 99)),
+            "step_max_us": float(np.max(st)), "n_steps": int(st.size)}
 
 
 def step_times(name, ctrl, truth, design, scenario) -> dict:
@@ -50,11 +82,7 @@ def step_times(name, ctrl, truth, design, scenario) -> dict:
         ``step_median_us``, ``step_p99_us``, ``step_max_us`` (the first step, with the solver's set-up,
         left out), ``n_steps``.
     """
-    variant, _ = told(name, ctrl, wall_limit_needed(ctrl, [scenario]), design)
-    res = simulate(truth, variant, scenario, fuse="off")  # timed every sample, never inside the engine
-    st = res.step_time[1:] * 1e6
-    return {"step_median_us": float(np.median(st)), "step_p99_us": float(np.percentile(st, 99)),
-            "step_max_us": float(np.max(st)), "n_steps": int(st.size)}
+    return _summary(_run_times(name, ctrl, truth, design, scenario))
 
 
 def reference_us(repeats: int = 100) -> float:
@@ -105,44 +133,75 @@ def _load():
         return math.nan
 
 
-def realtime_table(controllers, truth, design, scenario, *, dt=None, log=None):
+def _fresh(name, ctrl, design):
+    """A new controller like ``ctrl``, designed as the registry designs ``name``, not yet run (``ctrl`` itself
+    for a name the registry cannot rebuild)."""
+    from mimo_cmp.registry import rebuild
+
+    try:
+        return rebuild(name, ctrl, design)
+    except (KeyError, TypeError, ValueError):
+        return ctrl
+
+
+def realtime_table(controllers, truth, design, scenarios, *, dt=None, fresh=True, log=None):
     """Step times of every controller and whether it is real-time at ``dt``.
 
     Parameters
     ----------
     controllers : dict name -> Controller
     truth, design : Plant
-    scenario : Scenario
-        One run per controller (the timing scenario).
+    scenarios : Scenario or sequence of Scenario
+        The timing scenarios (:func:`timing_entries`), run in this order by each controller; a controller whose p99
+        on one of them is over twice the budget is not run on the rest (it is not real-time either way).
     dt : float, s, optional
-        Sample time of the budget (default the scenario's).
+        Sample time of the budget (default the first scenario's).
+    fresh : bool
+        Time a new controller built like each given one and designed the same way, as a head starts it (default),
+        or the given objects as they are (warmed by earlier runs).
     log : callable, optional
 
     Returns
     -------
     pandas.DataFrame
-        ``controller``, ``cost_class``, ``step_median_us``, ``step_p99_us``, ``step_max_us``, ``budget_us``
-        (:data:`BUDGET_FRACTION` x dt), ``real_time`` (p99 under the budget), ``margin`` (budget / p99),
-        ``load_1min`` (the machine's load average while it was measured), ``reference_us`` (:func:`reference_us`
-        timed just before the controller's run), ``p99_over_reference`` (the p99 in units of it) and
-        ``real_time_up_to_reference_us`` (``budget_us / p99_over_reference``: the slowest machine, by its
-        reference time, on which the controller would still be real-time if its step time scales with the
-        reference workload; :func:`verdict_by_speed`).
+        ``controller``, ``cost_class``, ``step_median_us`` (over every timed step), ``step_p99_us`` (the largest p99
+        of its runs), ``step_max_us``, ``n_steps`` (timed steps in all), ``worst_scenario`` (the run of that p99),
+        ``n_scenarios`` (runs timed), ``budget_us`` (:data:`BUDGET_FRACTION` x dt), ``real_time`` (p99 under the
+        budget on every run), ``margin`` (budget / p99), ``load_1min`` (the machine's load average while it was
+        measured), ``reference_us`` (:func:`reference_us` timed just before the controller's first run),
+        ``p99_over_reference`` (the p99 in units of it) and ``real_time_up_to_reference_us`` (``budget_us /
+        p99_over_reference``: the slowest machine, by its reference time, on which the controller would still be
+        real-time if its step time scales with the reference workload; :func:`verdict_by_speed`).
     """
     import pandas as pd
 
-    dt = scenario.dt if dt is None else float(dt)
+    scenarios = [scenarios] if hasattr(scenarios, "dt") else list(scenarios)
+    if not scenarios:
+        raise ValueError("realtime_table needs at least one timing scenario")
+    dt = scenarios[0].dt if dt is None else float(dt)
     budget = BUDGET_FRACTION * dt * 1e6
     rows = []
     for name, c in controllers.items():
+        run = _fresh(name, c, design) if fresh else c
         ref = reference_us()
-        t = step_times(name, c, truth, design, scenario)
-        rows.append({"controller": name, "cost_class": c.capabilities.cost, **t, "budget_us": budget,
+        times, worst = [], (-1.0, "")
+        for sc in scenarios:
+            st = _run_times(name, run, truth, design, sc)
+            times.append(st)
+            p99 = float(np.percentile(st, 99))
+            if p99 > worst[0]:
+                worst = (p99, sc.name)
+            if p99 > 2 * budget:
+                break
+        t = {**_summary(np.concatenate(times)), "step_p99_us": worst[0]}
+        rows.append({"controller": name, "cost_class": c.capabilities.cost, **t, "worst_scenario": worst[1],
+                     "n_scenarios": len(times), "budget_us": budget,
                      "real_time": bool(t["step_p99_us"] < budget), "margin": budget / t["step_p99_us"],
                      "load_1min": _load(), "reference_us": ref, "p99_over_reference": t["step_p99_us"] / ref,
                      "real_time_up_to_reference_us": budget * ref / t["step_p99_us"]})
         if log is not None:
-            log(f"  {name}: step median {t['step_median_us']:.0f} us, p99 {t['step_p99_us']:.0f} us")
+            log(f"  {name}: step median {t['step_median_us']:.0f} us, p99 {t['step_p99_us']:.0f} us "
+                f"({worst[1]}, the worst of {len(times)} run(s))")
     return pd.DataFrame(rows)
 
 

@@ -67,7 +67,8 @@ from mimo_cmp.evaluation.bounds import (
 )
 from mimo_cmp.evaluation.plots import plot_heatmap, plot_responses, plot_robustness
 from mimo_cmp.evaluation.ranking import PRIMARY, ranking_summary, winners
-from mimo_cmp.evaluation.realtime import BUDGET_FRACTION, best_realtime, latency_rows, realtime_table, verdict_by_speed
+from mimo_cmp.evaluation.realtime import (BUDGET_FRACTION, best_realtime, latency_rows, realtime_table, timing_entries,
+                                         verdict_by_speed)
 from mimo_cmp.evaluation.table import compare, safety_table, with_supervised
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.studies.options import n_jobs, plant_file, positive_int, registered_controllers
@@ -307,17 +308,19 @@ def _realtime(ctx, args, st, controllers, table, summary):
     if getattr(args, "no_realtime", False):
         return None, None, None
     entries = st["entries"]
-    timing_entry = next((e for e in entries if e.group == "recipe"), entries[0])
-    ctx.log(f"  step times on one run of {timing_entry.name} (compute-time verdict) ...")
+    timing = timing_entries(entries)
+    names = ", ".join(e.name for e in timing)
+    ctx.log(f"  step times on runs of {names} (compute-time verdict) ...")
     # the bare controllers, and the supervisor's cost on the paper's PI (the supervisor adds about the same
     # per sample to any controller; every supervised run's own step times are in timing.csv)
     timed = {n: c for n, c in controllers.items() if not n.endswith("+sup") or n == "pi_paper_t2+sup"}
-    rt = realtime_table(timed, st["truth"], st["dh"], timing_entry.scenario, log=ctx.log)
-    ctx.write_table("realtime", rt, title=f"Per-step compute time on one run of {timing_entry.name}, us (machine "
-                    f"dependent); real-time: p99 under {BUDGET_FRACTION:g} x dt", echo=ctx.verbose)
+    rt = realtime_table(timed, st["truth"], st["dh"], [e.scenario for e in timing], log=ctx.log)
+    ctx.write_table("realtime", rt, title=f"Per-step compute time of each controller, built fresh, on runs of {names}, "
+                    f"us (machine dependent); real-time: p99 under {BUDGET_FRACTION:g} x dt on every run",
+                    echo=ctx.verbose)
     best = best_realtime(summary, rt)
     best = None if best is None else {**best, "by_speed": verdict_by_speed(summary, rt).to_dict("records")}
-    ctx.record(realtime={"scenario": timing_entry.name, "budget_fraction_of_dt": BUDGET_FRACTION,
+    ctx.record(realtime={"scenarios": [e.name for e in timing], "budget_fraction_of_dt": BUDGET_FRACTION,
                          "best": best, "not_reproducible": "wall-clock times of this machine"})
     lat = None
     ranked_rt = [c for c in summary["controller"] if c in set(rt.loc[rt["real_time"], "controller"])]

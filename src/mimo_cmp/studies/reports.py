@@ -39,7 +39,12 @@ def _realtime_section(realtime, best, latency) -> list:
                  f"(median; {realtime['reference_us'].min():.0f}-{realtime['reference_us'].max():.0f}): "
                  "`p99_over_reference` compares runs on other machines or loads, "
                  "`mimo_cmp.evaluation.realtime.reference_us`")
-    parts += [f"Step times on one run (machine dependent; 1-minute load average {load} while measured{speed}):", "",
+    runs = ""
+    if "worst_scenario" in realtime:
+        runs = (" of each controller built fresh, on up to "
+                f"{int(realtime['n_scenarios'].max())} runs (`mimo_cmp.evaluation.realtime.TIMING_SCENARIOS`; the p99 "
+                "is that of its worst run, `worst_scenario`; a controller over twice the budget is not run further)")
+    parts += [f"Step times{runs} (machine dependent; 1-minute load average {load} while measured{speed}):", "",
               markdown_table(realtime, floatfmt="{:.4g}")]
     if latency is not None:
         parts += ["### One sample of computation delay", "",

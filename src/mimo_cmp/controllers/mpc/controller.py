@@ -343,6 +343,13 @@ class MPC(LoopedController):
         self._exact = bool(make_backend(self.backend_name, self.solver_settings).EXACT)
         self._post = _compiled_post(na, self.qp.n, self._W.shape[0], self._i_lo.start, self._i_hi.start, f.nU)
         self._post_prm = np.concatenate([f.u_op, [self.u_min, self.u_max, self.settings.du_max, 0.0]])
+        # the compiled step (DAQP on its C interface; bound per member on its first attached step): the library
+        # loaded now, at design, not in a sample
+        self._stepper = None
+        if self._post is not None and layout is not None and self.backend_name == "daqp":
+            from mimo_cmp.controllers.mpc import kernels
+
+            self._stepper = kernels.linear_stepper()
         self._T_cm = np.ascontiguousarray(T.ravel(order="F"))
 
     def set_preview(self, recipe=None, setpoints=None):
@@ -391,11 +398,8 @@ class MPC(LoopedController):
             step = "numpy"
             if self._post is not None:
                 step = "compiled tail"
-                if be.get("interface") == "c_api" and self._layout is not None:
-                    from mimo_cmp.controllers.mpc import kernels
-
-                    if kernels.linear_stepper() is not None:
-                        step = "compiled step (the product, DAQP's C functions and the tail in one call)"
+                if be.get("interface") == "c_api" and self._stepper is not None:
+                    step = "compiled step (the product, DAQP's C functions and the tail in one call)"
         return {"formulation": f"{self.qp_form} QP, 4N commands + 10 horizon-wide slacks (exact L-inf penalty)",
                 "solver_interface": be.get("interface", "python"), "step": step}
 
@@ -595,14 +599,9 @@ class MPC(LoopedController):
         the backend is not DAQP on its C interface (``DAQPBackend.interface``), there is no compiled tail, or no
         compiler."""
         ws = getattr(m.backend, "c_workspace", None)
-        if ws is None or m.raw is None:
+        if ws is None or m.raw is None or self._stepper is None:
             return None
-        from mimo_cmp.controllers.mpc import kernels
-
-        stepper = kernels.linear_stepper()
-        if stepper is None:
-            return None
-        return stepper.bind(self._W, m.v, m.buf, self._i_margin, self._i_vec, m.backend._Rinv, ws, m.raw)
+        return self._stepper.bind(self._W, m.v, m.buf, self._i_margin, self._i_vec, m.backend._Rinv, ws, m.raw)
 
     def _held_fast_ok(self, r, buf):
         """:meth:`_held_target_ok` from the margins the step's product computed (one ``min``)."""
