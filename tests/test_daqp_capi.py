@@ -151,3 +151,20 @@ def test_compiled_step_refuses_arrays_of_another_layout(default_plant, lin_model
     with pytest.raises(ValueError, match="layout"):
         stepper.bind(np.asfortranarray(c._W), m.v, m.buf, c._i_margin, c._i_vec, Rinv, ws, m.raw)
     assert stepper.bind(c._W, m.v, m.buf, c._i_margin, c._i_vec, Rinv, ws, m.raw) is not None
+
+
+def test_interface_says_what_the_setup_chose(lin_model):
+    """A constant QP gets the C interface; the re-linearised MPC's QP (its matrices change) keeps daqp.solve."""
+    from mimo_cmp.controllers.mpc.controller import make_backend
+    from mimo_cmp.controllers.mpc.formulation import MPCFormulation, MPCSettings
+
+    form = MPCFormulation(lin_model, MPCSettings(horizon=8), dt=0.01, u_min=0.0, u_max=10.0)
+    be = make_backend("daqp", {})
+    theta = np.zeros(form.G.shape[1]) if getattr(form, "G", None) is not None else None
+    g, lba, uba = form.vectors(theta)
+    be.setup(form, g, lba, uba)
+    assert be.interface == "c_api" and be.describe()["interface_reason"] is None
+    form.time_varying = True  # as the re-linearised MPC's form says
+    be2 = make_backend("daqp", {})
+    be2.setup(form, g, lba, uba)
+    assert be2.interface == "python" and "matrices change" in be2.describe()["interface_reason"]

@@ -62,14 +62,22 @@ class DAQPBackend(QPBackend):
 
     @property
     def interface(self):
-        """How DAQP is called: ``"c_api"`` (least-distance mode, DAQP's C functions directly:
+        """How DAQP is called: ``"c_api"`` (least-distance mode on a constant QP, DAQP's C functions directly:
         :mod:`~mimo_cmp.controllers.mpc.daqp_capi`; the same solves as through ``daqp.Model``) or ``"python"``
-        (``daqp.Model`` and ``daqp.solve``: QP mode, or the C interface unavailable here)."""
-        return "c_api" if self.settings["ldp"] and daqp_capi.unavailable() is None else "python"
+        (``daqp.Model`` and ``daqp.solve``: QP mode, a QP whose matrices change, or the C interface unavailable
+        here). Before :meth:`setup`, what a constant QP would get; after, what the setup chose."""
+        if "_cws" in self.__dict__:
+            return "c_api" if self._cws is not None else "python"
+        return "c_api" if self._capi_wanted() else "python"
+
+    def _capi_wanted(self):
+        return bool(self.settings["ldp"]) and daqp_capi.unavailable() is None
 
     def describe(self) -> dict:
-        return {**super().describe(), "interface": self.interface,
-                "interface_reason": daqp_capi.unavailable() if self.settings["ldp"] else "QP mode"}
+        why = daqp_capi.unavailable() if self.settings["ldp"] else "QP mode"
+        if why is None and self.__dict__.get("_cws", 1) is None:
+            why = "a QP whose matrices change, or whose H is not positive definite: daqp.solve / daqp.Model"
+        return {**super().describe(), "interface": self.interface, "interface_reason": why}
 
     # --- the least-distance form -------------------------------------------------------
     @staticmethod
@@ -137,6 +145,7 @@ class DAQPBackend(QPBackend):
         self._bu = np.where(np.isfinite(np.concatenate([form.ubx, uba])), np.concatenate([form.ubx, uba]), _BIG)
         self._bl = np.where(np.isfinite(np.concatenate([form.lbx, lba])), np.concatenate([form.lbx, lba]), -_BIG)
         self._fin_u, self._fin_l = self._bu < _BIG, self._bl > -_BIG
+        want_capi = self._capi_wanted()
         self._model = self._cws = self._attached_bounds = None
         if self._ldp is not None:
             Rinv, Hinv, Abar = self._ldp
@@ -144,7 +153,7 @@ class DAQPBackend(QPBackend):
             self._AH = np.ascontiguousarray(Abar @ Hinv)
             bu, bl, self._hg = self._ldp_bounds(g)
             M = np.ascontiguousarray(Abar @ Rinv)
-            if self.interface == "c_api":
+            if want_capi:
                 # DAQP's C functions called directly: the calls daqp.Model makes, without its wrapper
                 self._cws = daqp_capi.LDPWorkspace(M, bu, bl, settings)
                 self._cws.point(*self._cws._bounds)
