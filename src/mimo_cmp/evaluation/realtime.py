@@ -52,8 +52,19 @@ TIMING_SCENARIOS = ("recipe", "profile_wall_limit", "fault_sensor_dropout_c3")
 
 
 def timing_entries(entries):
-    """The entries of :data:`TIMING_SCENARIOS` among ``entries`` (SuiteScenario), in that order; if none of them is
-    there, the first recipe entry, else the first entry."""
+    """The entries the compute-time verdict times controllers on.
+
+    Parameters
+    ----------
+    entries : sequence of SuiteScenario
+        The comparison's suite (or part of it).
+
+    Returns
+    -------
+    list of SuiteScenario
+        Those named in :data:`TIMING_SCENARIOS`, in that order; if none of them is there, the first recipe
+        entry, else the first entry.
+    """
     by_name = {e.name: e for e in entries}
     chosen = [by_name[n] for n in TIMING_SCENARIOS if n in by_name]
     if not chosen:
