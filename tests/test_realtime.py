@@ -214,12 +214,12 @@ def test_realtime_table_times_fresh_controllers_on_every_scenario_and_skips_hope
     rt = realtime_table(controllers, truth, dh, scs, dt=10.0)  # a 5 s budget: every one real-time
     assert calls == {n: 0 for n in controllers}  # fresh controllers ran, not these
     assert (rt["n_scenarios"] == 2).all() and (rt["n_steps"] == 149 + 99).all()
-    assert set(rt["worst_scenario"]) <= {e.name for e in entries} and rt["real_time"].all()
+    assert set(rt["worst_scenario"]) <= {e.name for e in entries} and rt["real_time"].all() and rt["fresh"].all()
     rt = realtime_table(controllers, truth, dh, scs, dt=1e-9)  # a budget no step meets: one run each
     assert (rt["n_scenarios"] == 1).all() and (rt["n_steps"] == 149).all() and not rt["real_time"].any()
     assert (rt["worst_scenario"] == entries[0].name).all()
     warm = realtime_table(controllers, truth, dh, scs[:1], fresh=False)
     assert calls == {n: 150 for n in controllers}  # fresh=False: the given objects ran
-    assert (warm["n_scenarios"] == 1).all()
+    assert (warm["n_scenarios"] == 1).all() and not warm["fresh"].any()
     with pytest.raises(ValueError, match="at least one timing scenario"):
         realtime_table(controllers, truth, dh, [])

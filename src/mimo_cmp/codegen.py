@@ -458,6 +458,12 @@ class RawCall:
         self._fn.restype = ctypes.c_int
         self._lib = lib  # keep the library loaded
 
+    def addresses(self):
+        """``(function, arg, res, iw, w)``: the compiled function's address and those of its argument arrays, as
+        integers, for compiled code that calls it with these buffers (valid while this object lives)."""
+        return (ctypes.cast(self._fn, ctypes.c_void_p).value, ctypes.addressof(self._arg), ctypes.addressof(self._res),
+                ctypes.addressof(self._iw), ctypes.addressof(self._w))
+
     def __call__(self) -> None:
         """Evaluate with the current :attr:`inputs`; results in :attr:`outputs`."""
         if self._fn(self._arg, self._res, self._iw, self._w, 0) != 0:

@@ -24,6 +24,7 @@ from mimo_cmp import metrics
 from mimo_cmp.controllers.base import Controller
 from mimo_cmp.controllers.mpc import MPC
 from mimo_cmp.controllers.pi import IntegralSeparationPI
+from mimo_cmp.evaluation.realtime import reference_us
 from mimo_cmp.plants.linear import linearize, paper_model
 from mimo_cmp.plants.params import Plant
 from mimo_cmp.sim.scenario import Scenario
@@ -170,13 +171,6 @@ def _row(be, N, rec, res, run_sc):
     }
 
 
-def _reference_us():
-    """:func:`mimo_cmp.evaluation.realtime.reference_us` (50 repetitions): the machine's speed index now, us."""
-    from mimo_cmp.evaluation.realtime import reference_us
-
-    return reference_us(50)
-
-
 def speed_table(plant, *, horizons=HORIZONS, backends=BACKENDS, duration=4.0, nmpc_duration=0.5,
                 nmpc_max_horizon=20, seed=0, design_model="linearised", log=print):
     """Per-step times of every backend at every horizon (one closed-loop run each).
@@ -228,7 +222,7 @@ def speed_table(plant, *, horizons=HORIZONS, backends=BACKENDS, duration=4.0, nm
                 log(f"  skip {be}: {exc}")
                 continue
             rec = _Recorder(ctrl)
-            ref_us = _reference_us()  # the machine's speed just before this run
+            ref_us = reference_us(50)  # the machine's speed just before this run
             # the NLP is slow: a shorter run (the profile transient) is enough to time it
             if be == "nmpc":
                 run_sc = nmpc_scenario(min(duration, nmpc_duration), seed)

@@ -145,14 +145,14 @@ def _load():
 
 
 def _fresh(name, ctrl, design):
-    """A new controller like ``ctrl``, designed as the registry designs ``name``, not yet run (``ctrl`` itself
-    for a name the registry cannot rebuild)."""
+    """``(controller, True)``: a new controller like ``ctrl``, designed as the registry designs ``name``, not yet
+    run; ``(ctrl, False)`` for a name the registry cannot rebuild (the table's ``fresh`` column says so)."""
     from mimo_cmp.registry import rebuild
 
     try:
-        return rebuild(name, ctrl, design)
+        return rebuild(name, ctrl, design), True
     except (KeyError, TypeError, ValueError):
-        return ctrl
+        return ctrl, False
 
 
 def realtime_table(controllers, truth, design, scenarios, *, dt=None, fresh=True, log=None):
@@ -177,7 +177,7 @@ def realtime_table(controllers, truth, design, scenarios, *, dt=None, fresh=True
     pandas.DataFrame
         ``controller``, ``cost_class``, ``step_median_us`` (over every timed step), ``step_p99_us`` (the largest p99
         of its runs), ``step_max_us``, ``n_steps`` (timed steps in all), ``worst_scenario`` (the run of that p99),
-        ``n_scenarios`` (runs timed), ``budget_us`` (:data:`BUDGET_FRACTION` x dt), ``real_time`` (p99 under the
+        ``n_scenarios`` (runs timed), ``fresh`` (whether a new controller was timed), ``budget_us`` (:data:`BUDGET_FRACTION` x dt), ``real_time`` (p99 under the
         budget on every run), ``margin`` (budget / p99), ``load_1min`` (the machine's load average while it was
         measured), ``reference_us`` (:func:`reference_us` timed just before the controller's first run),
         ``p99_over_reference`` (the p99 in units of it) and ``real_time_up_to_reference_us`` (``budget_us /
@@ -193,7 +193,7 @@ def realtime_table(controllers, truth, design, scenarios, *, dt=None, fresh=True
     budget = BUDGET_FRACTION * dt * 1e6
     rows = []
     for name, c in controllers.items():
-        run = _fresh(name, c, design) if fresh else c
+        run, is_fresh = _fresh(name, c, design) if fresh else (c, False)
         ref = reference_us()
         times, worst = [], (-1.0, "")
         for sc in scenarios:
@@ -206,7 +206,7 @@ def realtime_table(controllers, truth, design, scenarios, *, dt=None, fresh=True
                 break
         t = {**_summary(np.concatenate(times)), "step_p99_us": worst[0]}
         rows.append({"controller": name, "cost_class": c.capabilities.cost, **t, "worst_scenario": worst[1],
-                     "n_scenarios": len(times), "budget_us": budget,
+                     "n_scenarios": len(times), "fresh": is_fresh, "budget_us": budget,
                      "real_time": bool(t["step_p99_us"] < budget), "margin": budget / t["step_p99_us"],
                      "load_1min": _load(), "reference_us": ref, "p99_over_reference": t["step_p99_us"] / ref,
                      "real_time_up_to_reference_us": budget * ref / t["step_p99_us"]})

@@ -75,7 +75,7 @@ class DAQPBackend(QPBackend):
 
     def describe(self) -> dict:
         why = daqp_capi.unavailable() if self.settings["ldp"] else "QP mode"
-        if why is None and self.__dict__.get("_cws", 1) is None:
+        if why is None and self.interface == "python":  # set up on a QP the least-distance form does not take
             why = "a QP whose matrices change, or whose H is not positive definite: daqp.solve / daqp.Model"
         return {**super().describe(), "interface": self.interface, "interface_reason": why}
 
@@ -156,7 +156,6 @@ class DAQPBackend(QPBackend):
             if want_capi:
                 # DAQP's C functions called directly: the calls daqp.Model makes, without its wrapper
                 self._cws = daqp_capi.LDPWorkspace(M, bu, bl, settings)
-                self._cws.point(*self._cws._bounds)
                 self._H = self._A = None
                 self._lam = None
                 return

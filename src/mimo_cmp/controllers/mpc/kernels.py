@@ -661,11 +661,8 @@ class _LinearStepper:
                 and workspace.qp.blower == buf[i_vec + nb:].ctypes.data):
             raise ValueError("the arrays do not have the sizes of the linear MPC's compiled step")
         dims = np.array([nr, nc, margins.start, margins.stop, i_vec, nb, n], dtype=np.intc)
-        work, qp, res, update, solve = workspace.addresses()
-        fn_addr = ctypes.cast(raw._fn, ctypes.c_void_p).value
         ptrs = (ctypes.c_void_p * 16)(W.ctypes.data, v.ctypes.data, buf.ctypes.data, Rinv.ctypes.data, z.ctypes.data,
-                                      work, qp, res, update, solve, self._gemv, fn_addr, ctypes.addressof(raw._arg),
-                                      ctypes.addressof(raw._res), ctypes.addressof(raw._iw), ctypes.addressof(raw._w))
+                                      *workspace.addresses(), self._gemv, *raw.addresses())
         out = np.zeros(3)
         call = functools.partial(self._fn, dims.ctypes.data, ptrs, out.ctypes.data)
         call.out = out
