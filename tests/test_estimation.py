@@ -11,7 +11,7 @@ import pytest
 import scipy.linalg
 
 from mimo_cmp.controllers.mpc import MPC
-from mimo_cmp.controllers.mpc.estimation import ExtendedKalmanFilter, PredictionModel
+from mimo_cmp.controllers.mpc.estimation import DisturbanceAdaptation, ExtendedKalmanFilter, PredictionModel
 from mimo_cmp.plants import head as _head
 from mimo_cmp.registry import design_head, design_model
 from mimo_cmp.units import psi_to_kpa
@@ -237,3 +237,77 @@ def test_generated_prediction_is_the_numpy_filter(disturbance, vm, dh, monkeypat
         got = f.predict(u)[0], f.d_prior, f.P_prior, f.gain
         for a, b in zip(got, ref):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
+
+
+def _event_weight(f, quiet, event):
+    """Where each zone's disturbance variance of the coming prediction sits between ``quiet`` (0) and ``event`` (1)."""
+    return np.log(f.q_d_now / quiet) / np.log(event / quiet)
+
+
+@pytest.mark.parametrize("disturbance", ["output", "input"])
+def test_adaptation_is_quiet_on_the_sensor_noise_and_fast_on_a_bias(disturbance, lin):
+    """``DisturbanceAdaptation``: on readings that are the model's output plus white noise of the filter's own
+    variance, each zone's disturbance variance sits at the quiet level on most samples (above it on at most 25 %,
+    at the event level on at most 0.5 %; measured 11-15 % and 0.05 %); a 10-sigma bias on zone 2 takes that zone
+    to the event level at the first biased sample and leaves the others below half-way (measured 0.24); once the
+    estimate has absorbed the bias the level falls by at most ``1 / n_release`` per sample, back to quiet."""
+    pm = PredictionModel.linear(lin, dt=0.01, disturbance=disturbance)
+    a = DisturbanceAdaptation(quiet_ratio=0.01)
+    f = ExtendedKalmanFilter(pm, q_x=KF["kf_q_x"], q_d=KF["kf_q_d"], r=KF["kf_r"], adapt=a)
+    y0, u0 = psi_to_kpa(np.full(4, 1.5)), np.full(4, 1.03)
+    f.start(y0, u0)
+    quiet, event = np.full(4, KF["kf_q_d"] * a.quiet_ratio), np.full(4, KF["kf_q_d"])
+    np.testing.assert_allclose(f.q_d_now, quiet, rtol=1e-12)  # starts at rest
+    rng = np.random.default_rng(7)
+    sd = np.sqrt(KF["kf_r"])
+    W = []
+    for k in range(2400):
+        f.correct(y0 + sd * rng.standard_normal(4) + (np.array([0.0, 10 * sd, 0.0, 0.0]) if k >= 2000 else 0.0))
+        f.predict(u0)
+        W.append(_event_weight(f, quiet, event))
+    W = np.array(W)
+    rest = W[:2000]
+    assert np.all(rest >= -1e-9) and np.all(rest <= 1 + 1e-6)
+    assert np.all((rest > 1e-9).mean(axis=0) <= 0.25) and np.all((rest > 1 - 1e-9).mean(axis=0) <= 0.005)
+    np.testing.assert_allclose(W[2000, 1], 1.0, atol=1e-6)
+    assert np.all(W[2000:2010, [0, 2, 3]] < 0.5)
+    assert np.min(np.diff(W, axis=0)) >= -1.0 / a.n_release - 1e-9
+    assert np.median(W[2200:, 1]) < 1e-9  # the bias absorbed: zone 2 at rest again
+
+
+def test_adaptation_at_the_event_level_is_the_plain_filter(lin):
+    """With ``quiet_ratio = 1`` the adapted filter's estimates and gains are the plain filter's (to
+    1e-12: the variance passes through a logarithm and back)."""
+    pm = PredictionModel.linear(lin, dt=0.01, disturbance="input")
+    y0, u0 = psi_to_kpa(np.full(4, 1.5)), np.full(4, 1.03)
+    plain = _ekf(pm)
+    adapted = ExtendedKalmanFilter(pm, q_x=KF["kf_q_x"], q_d=KF["kf_q_d"], r=KF["kf_r"],
+                                   adapt=DisturbanceAdaptation(quiet_ratio=1.0))
+    rng = np.random.default_rng(11)
+    for f in (plain, adapted):
+        f.start(y0, u0)
+    for _ in range(300):
+        y, u = y0 + 0.05 * rng.standard_normal(4), u0 + 0.05 * rng.standard_normal(4)
+        for f in (plain, adapted):
+            f.correct(y)
+            f.predict(u)
+        np.testing.assert_allclose(adapted.gain, plain.gain, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(adapted.x_prior, plain.x_prior, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(adapted.d_prior, plain.d_prior, rtol=0, atol=1e-12)
+
+
+def test_adaptation_settings_are_checked(lin):
+    """Bad settings are refused with the setting's name (a quiet level above the event level too), and a filter
+    refuses an adaptation of another type."""
+    for kw, match in (({"quiet_ratio": 0.0}, "quiet_ratio"), ({"quiet_ratio": float("nan")}, "quiet_ratio"),
+                      ({"quiet_ratio": 1.5}, "quiet_ratio"),
+                      ({"n_avg": 0.5}, "n_avg"), ({"n_release": float("inf")}, "n_release"),
+                      ({"score_low": -1.0}, "score_low"), ({"score_low": 9.0, "score_high": 9.0}, "score_high"),
+                      ({"n_avg": "4"}, "n_avg")):
+        with pytest.raises(ValueError if "n_avg" not in kw or kw["n_avg"] != "4" else TypeError, match=match):
+            DisturbanceAdaptation(**kw)
+    pm = PredictionModel.linear(lin, dt=0.01, disturbance="output")
+    with pytest.raises(TypeError, match="DisturbanceAdaptation"):
+        ExtendedKalmanFilter(pm, q_x=1e-4, q_d=1e-2, r=1e-4, adapt={"q_quiet": 1e-3})
+    assert DisturbanceAdaptation().to_dict() == {"quiet_ratio": 0.01, "n_avg": 4.0, "score_low": 2.0, "score_high": 9.0,
+                                                 "n_release": 25.0}

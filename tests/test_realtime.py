@@ -158,22 +158,24 @@ def test_realtime_table_and_latency_rows_on_cheap_controllers():
 
 def test_latency_rows_add_the_real_time_nmpc_told_the_delay():
     """A controller with a ``delay`` hyperparameter gets a second set of rows, told the delay; on the suite's
-    chamber-4 step one sample of delay makes the real-time NMPC crawl (3.99 s measured; without move blocking it
-    cycles: inf), told it settles (0.17 s measured)."""
+    0.5 psi all-zone step one sample of delay costs the real-time NMPC 0.05 s (0.13 -> 0.18 s measured; with the
+    plain filter, ``kf_adapt=None``, it crawls: 3.81 s), told the delay 0.01 s (0.14 s)."""
     from mimo_cmp.evaluation.realtime import TOLD_DELAY_SUFFIX
 
     truth = Plant.default()
     dh = design_head(truth)
-    entries = [e for e in S.suite(seed=0) if e.name == "single_c4_1psi"]
+    entries = [e for e in S.suite(seed=0) if e.name in ("uniform_0.5psi", "single_c4_1psi")]
     table, _, _, controllers = compare(["nmpc_rti"], entries, truth=truth, design=dh)
-    lat = latency_rows(["nmpc_rti"], controllers, entries, truth, dh, table, delay=1).set_index("controller")
-    assert list(lat.index) == ["nmpc_rti", "nmpc_rti" + TOLD_DELAY_SUFFIX]
-    plain, told = lat.loc["nmpc_rti"], lat.loc["nmpc_rti" + TOLD_DELAY_SUFFIX]
-    assert plain.no_delay == told.no_delay == table.set_index("controller").loc["nmpc_rti", "response_time_s"]
-    assert plain.delay_1 > told.delay_1 + 0.5 and told.delay_1 <= plain.no_delay + 0.06, (plain.delay_1, told.delay_1)
-    assert "wall limit dp_max" in told.note  # told the wall limit too, and kept its delay (registry.rebuild)
+    lat = latency_rows(["nmpc_rti"], controllers, entries, truth, dh, table, delay=1).set_index(["controller", "scenario"])
+    assert sorted(set(lat.index.get_level_values(0))) == ["nmpc_rti", "nmpc_rti" + TOLD_DELAY_SUFFIX]
+    ref = table.set_index(["controller", "scenario"])["response_time_s"]
+    plain, told = lat.loc[("nmpc_rti", "uniform_0.5psi")], lat.loc[("nmpc_rti" + TOLD_DELAY_SUFFIX, "uniform_0.5psi")]
+    assert plain.no_delay == told.no_delay == ref[("nmpc_rti", "uniform_0.5psi")]
+    assert plain.delay_1 > told.delay_1 + 0.02 and told.delay_1 <= plain.no_delay + 0.02, (plain.delay_1, told.delay_1)
+    # told the wall limit too, and kept its delay (registry.rebuild)
+    assert "wall limit dp_max" in lat.loc[("nmpc_rti" + TOLD_DELAY_SUFFIX, "single_c4_1psi")].note
     only = latency_rows(["nmpc_rti"], controllers, entries, truth, dh, table, delay=1, compensate=False)
-    assert list(only["controller"]) == ["nmpc_rti"]
+    assert set(only["controller"]) == {"nmpc_rti"} and len(only) == len(entries)
 
 
 def test_the_reference_workload_is_a_positive_time_and_checks_its_input():

@@ -69,14 +69,14 @@ def test_one_iteration_on_a_linear_model_is_the_linear_mpc(disturbance, lin, dh)
 
 
 def test_on_a_linear_model_it_runs_the_linear_mpc_closed_loop(lin, dh, default_plant):
-    """Designed on the same linear model, with the same filter (no disturbance hold), the real-time NMPC and the
+    """Designed on the same linear model, with the same filter (no disturbance hold, no adaptation), the real-time NMPC and the
     linear MPC (DAQP, no terminal cost) give the same commands over a closed-loop run on the nonlinear head with
     sensor noise (1e-6 V; measured 1e-11 V). The D/A converter and the valve dead band are off for this check: a
     difference of 1e-13 V on a quantisation step would otherwise become one step (2.4 mV) and the runs would
     part."""
     kf = {"kf_q_x": 1e-4, "kf_q_d": 1e-2, "kf_r": 0.0138**2, "disturbance": "output", "dp_max": DP}
-    c = RTINMPC(head=dh, horizon=N, kf_q_p=kf["kf_q_x"], disturbance_hold=0.0, move_blocking=None,
-                **kf).design(lin)  # as the MPC's
+    c = RTINMPC(head=dh, horizon=N, kf_q_p=kf["kf_q_x"], disturbance_hold=0.0, move_blocking=None, kf_adapt=None,
+                vent_hold=False, **kf).design(lin)  # as the MPC's
     m = MPC(backend="daqp", horizon=N, terminal="none", **kf).design(lin)
     plant = default_plant.replace(actuator=default_plant.actuator.replace(dac_bits=0, deadband=0.0))
     sc = Scenario.step_psi(before_psi=[1.0] * 4, after_psi=[1.2, 1.4, 1.6, 1.4], duration=0.6, seed=4)
@@ -248,24 +248,85 @@ def test_large_step_on_the_nonlinear_head(rti, default_plant):
 
 
 def test_vented_chamber_stays_vented(rti, default_plant):
-    """Chambers held at 0 psi beside chambers at 3.5 psi: their valves stay (nearly) shut, true pressure within
-    0.002 psi of 0 (the sensor's noise std; measured 0.0012 psi), although the noise reads below 0 kPa about half
-    of the time. The estimate is kept physical; without that the filter follows the noise below 0 and the
-    controller lifts the chambers by several times more (measured 0.007 psi)."""
+    """Chambers held at 0 psi beside chambers at 3.5 psi, although the noise reads below 0 kPa about half of the
+    time. By default their disturbance estimates are held while they are vented (``vent_hold``: at the vent the
+    readings say nothing about a valve's offset) and their true pressure stays at 0 (below 1e-5 psi; measured
+    1.6e-7). Without the hold the estimate is still kept physical and the pressure stays within 0.005 psi
+    (measured 0.0033; the plain filter 0.0013); without the hold and without the projection the filter follows
+    the noise below 0 and the controller lifts the chambers by twice as much or more (measured 0.0077; the
+    plain filter 0.0135)."""
     from mimo_cmp.controllers.mpc.estimation import ExtendedKalmanFilter
     from mimo_cmp.controllers.mpc.nmpc import filter_noise
 
     class Unprojected(RTINMPC):
         def _new_filter(self):
             q_x, q_d = filter_noise(self.model, self.settings, self.kf_q_p)
-            return ExtendedKalmanFilter(self.model, q_x=q_x, q_d=q_d, r=self.settings.kf_r, project=False)
+            return ExtendedKalmanFilter(self.model, q_x=q_x, q_d=q_d, r=self.settings.kf_r, project=False,
+                                        adapt=self.kf_adapt)
 
     sc = Scenario.step_psi(before_psi=[3.5, 0.0, 3.5, 0.0], after_psi=[3.5, 0.0, 3.5, 0.0], duration=1.0, seed=5)
-    runs = [simulate(default_plant, cls(head=rti.head, horizon=N, dp_max=psi_to_kpa(3.6)).design(), sc)
-            for cls in (RTINMPC, Unprojected)]
+    ctrls = [RTINMPC(head=rti.head, horizon=N, dp_max=psi_to_kpa(3.6)).design(),
+             RTINMPC(head=rti.head, horizon=N, dp_max=psi_to_kpa(3.6), vent_hold=False).design(),
+             Unprojected(head=rti.head, horizon=N, dp_max=psi_to_kpa(3.6), vent_hold=False).design()]
+    runs = [simulate(default_plant, c, sc) for c in ctrls]
     peaks = [np.max(np.abs(kpa_to_psi(res.p[:, [1, 3]]))) for res in runs]
     assert np.mean(runs[0].y[:, [1, 3]] < 0) > 0.3
-    assert peaks[0] < 0.002 and peaks[1] > 2 * peaks[0], peaks
+    assert peaks[0] < 1e-5 and peaks[1] < 0.005 and peaks[2] > 2 * peaks[1], peaks
+    ekf = ctrls[0]._members[0].ekf
+    np.testing.assert_array_equal(ekf.d[[1, 3]], 0.0)  # held at the start's estimate (0 V at the vent)
+    assert ctrls[0].design_info()["disturbance_hold"]["vented_zones"] is True
+    assert ctrls[1].hyperparameters()["vent_hold"] is False
+
+
+def test_default_filter_is_quiet_at_rest_and_the_plain_one_is_not(dh, default_plant):
+    """At rest (every chamber held at 1.5 psi for 2 s) the default filter's adaptation keeps the disturbance
+    variance at its quiet level, and the sensor's noise moves the commands less than half as much as with the
+    plain filter (``kf_adapt=None``; measured command std over the last 1.5 s 0.011-0.013 V against
+    0.041-0.050 V); the true pressures wander less (0.0005-0.0007 psi std against 0.0011-0.0014)."""
+    sc = Scenario.step_psi(before_psi=[1.5] * 4, after_psi=[1.5] * 4, duration=2.0, seed=2)
+    adaptive = make("nmpc_rti", dh)
+    plain = make("nmpc_rti", dh, kf_adapt=None)
+    assert adaptive.kf_adapt is not None and plain.kf_adapt is None
+    assert adaptive.design_info()["estimator_adaptation"] == adaptive.kf_adapt.to_dict()
+    runs = {k: simulate(default_plant, c, sc) for k, c in (("adaptive", adaptive), ("plain", plain))}
+    u_std = {k: r.u[50:].std(axis=0) for k, r in runs.items()}
+    p_std = {k: kpa_to_psi(r.p[50:]).std(axis=0) for k, r in runs.items()}
+    assert np.all(u_std["adaptive"] < 0.5 * u_std["plain"]), u_std
+    assert np.all(p_std["adaptive"] < p_std["plain"]), p_std
+    ekf = adaptive._members[0].ekf
+    assert np.all(ekf.score >= 0) and np.all(np.isfinite(ekf.score))
+    with pytest.raises(TypeError, match="kf_adapt"):
+        RTINMPC(head=dh, kf_adapt={"quiet_ratio": 0.1})
+
+
+def test_adaptation_table_over_seeds_reads_its_own_rows(default_plant):
+    """``estimator_adaptation_table`` (``mimo-cmp run mpc_benchmark --adaptation-only``): per seed, the variants'
+    coupling over the paper's PI's and event IAE over the better reference's are the rows' own ratios; the summary
+    counts the steps above the PI's; on seed 0 the default filter's worst coupling ratio is below the plain
+    filter's (measured 1.03 against 1.19) and its event IAEs within 1.5x the better reference's (measured 0.65,
+    1.17, 1.25). Bad seeds or no variants are refused."""
+    from mimo_cmp.evaluation.mpc_speed import adaptation_summary, estimator_adaptation_table
+
+    df = estimator_adaptation_table(default_plant, seeds=(0,))
+    rti = df[df.controller == "nmpc_rti"]
+    assert set(rti.variant) == {"adaptive", "plain"} and set(df[df.controller != "nmpc_rti"].variant) == {""}
+    pi = df[df.controller == "pi_paper_t2"].set_index("scenario")
+    refs = df[df.controller.isin(["pi_paper_t2", "lqi"])].groupby("scenario").event_iae_psi_s.min()
+    for r in rti.itertuples():
+        if r.group == "single":
+            assert r.coupling_over_pi == pytest.approx(r.coupling_peak_psi / pi.loc[r.scenario, "coupling_peak_psi"])
+        else:
+            assert r.iae_over_best_reference == pytest.approx(r.event_iae_psi_s / refs[r.scenario])
+    summ = adaptation_summary(df).set_index("variant")
+    worst = rti[rti.group == "single"].groupby("variant").coupling_over_pi.max()
+    assert summ.loc["adaptive", "coupling_over_pi_max"] == worst["adaptive"] < worst["plain"]
+    assert summ.loc["plain", "steps_above_pi"] == int((rti[(rti.variant == "plain") & (rti.group == "single")]
+                                                       .coupling_over_pi > 1).sum())
+    assert rti[(rti.variant == "adaptive") & (rti.group == "disturbance")].iae_over_best_reference.max() <= 1.5
+    with pytest.raises(ValueError, match="seed"):
+        estimator_adaptation_table(default_plant, seeds=())
+    with pytest.raises(ValueError, match="variants"):
+        estimator_adaptation_table(default_plant, seeds=(0,), variants={})
 
 
 def test_solver_failure_falls_back_to_hold(dh):
@@ -319,7 +380,8 @@ def test_registered_and_bad_arguments(dh):
 def test_input_disturbance_model_rejects_supply_drop_and_leak_better(dh, default_plant):
     """Why the NMPC family's default is the input (valve offset) disturbance: on a 30 % supply drop and a leak in
     chamber 1 (the comparison's events, shortened), the effect of the event (IAE of the true pressures against the
-    event-free twin) is at least 3 times smaller than with the output disturbance (measured 7.4 and 5.8 times)."""
+    event-free twin) is at least 2 times smaller than with the output disturbance (measured 5.1 and 3.1 times with
+    the default adaptive filter; 7.4 and 5.8 with the plain one)."""
     from mimo_cmp.sim.events import Leak, SupplyDrop
 
     level = psi_to_kpa(np.full(4, 1.5))
@@ -334,7 +396,7 @@ def test_input_disturbance_model_rejects_supply_drop_and_leak_better(dh, default
                                             t_event=0.2)
             iae[name, dist] = float(np.sum(ev_res["iae_dev_kpa_s"]))
     for name in ("supply", "leak"):
-        assert iae[name, "input"] * 3 < iae[name, "output"], iae
+        assert iae[name, "input"] * 2 < iae[name, "output"], iae
 
 
 def test_failed_preparation_falls_back(dh):
@@ -382,8 +444,9 @@ def test_a_step_holds_every_zones_disturbance_by_default(dh, default_plant):
     """``hold_scope``: a step of chamber 2 alone holds the disturbance estimate of every zone (``"all"``, the
     default) or of chamber 2 only (``"stepped"``), for ``disturbance_hold`` s, then releases it over
     ``disturbance_release`` s; and on the suite's chamber-3 step (the neighbours pre-inflated, the design head's
-    walls 20 % off) holding every zone keeps the neighbours' coupling peak at least 25 % lower (measured: 0.0091
-    against 0.0164 psi; the paper's PI 0.0097)."""
+    walls 20 % off) holding every zone keeps the neighbours' coupling peak at least 25 % lower with the plain
+    filter (measured: 0.0091 against 0.0164 psi; the paper's PI 0.0097) and lower with the default adaptive one,
+    whose quiet level follows the neighbours' transient slowly anyway (measured: 0.0094 against 0.0098)."""
     from mimo_cmp import scenarios as S
     from mimo_cmp.evaluation.table import controller_rows
 
@@ -405,10 +468,12 @@ def test_a_step_holds_every_zones_disturbance_by_default(dh, default_plant):
         assert np.all(np.diff(np.array(weights), axis=0) >= 0.0)  # released, never held again
         np.testing.assert_array_equal(weights[-1], np.ones(4))
     entries = [e for e in S.suite(seed=0) if e.name == "single_c3_1psi"]
-    peaks = {scope: controller_rows("nmpc_rti", make("nmpc_rti", dh, hold_scope=scope), entries, dh,
-                                    default_plant)[0]["single_c3_1psi"]["coupling_peak_psi"]
-             for scope in ("all", "stepped")}
-    assert peaks["all"] < 0.75 * peaks["stepped"], peaks
+    filters = {"adaptive": {}, "plain": {"kf_adapt": None}}
+    peaks = {(scope, f): controller_rows("nmpc_rti", make("nmpc_rti", dh, hold_scope=scope, **kw), entries, dh,
+                                         default_plant)[0]["single_c3_1psi"]["coupling_peak_psi"]
+             for scope in ("all", "stepped") for f, kw in filters.items()}
+    assert peaks[("all", "plain")] < 0.75 * peaks[("stepped", "plain")], peaks
+    assert peaks[("all", "adaptive")] < peaks[("stepped", "adaptive")], peaks
     with pytest.raises(ValueError, match="hold_scope"):
         RTINMPC(head=dh, hold_scope="neighbours")
 
@@ -452,15 +517,24 @@ def test_delay_compensation_predicts_through_the_pending_commands(dh):
             RTINMPC(head=dh, delay=bad)
 
 
-def test_delay_compensation_keeps_the_fast_chamber_settling_under_one_sample_of_delay(dh, delay_response_times):
+def test_delay_compensation_keeps_the_fast_chamber_settling_under_one_sample_of_delay(dh, default_plant,
+                                                                                      delay_response_times):
     """One sample of computation delay (``simulate(..., delay=1)``) on the suite's chamber-4 step and 2 psi
-    all-zone step: uncompensated, the real-time NMPC crawls on chamber 4 (3.99 s; without move blocking it cycles
-    and never settles inside 0.02 psi); told the delay (``delay=1``) it settles within 0.06 s of its delay-free
-    response (measured 0.17 against 0.12 s and 0.42 against 0.42 s; uncompensated 0.42 s at 2 psi, 0.55 s without
-    move blocking)."""
+    all-zone step: told the delay (``delay=1``) the real-time NMPC settles within 0.06 s of its delay-free
+    response (measured 0.17 against 0.11 s and 0.42 against 0.42 s), and so it does uncompensated with its
+    default filter (0.17 and 0.42 s: at rest the adaptive filter does not chase what the delay does to its
+    predictions); with the plain filter (``kf_adapt=None``) uncompensated it crawls on chamber 4 (3.99 s with move
+    blocking, never settling inside 0.02 psi without)."""
+    from mimo_cmp import scenarios as S
+    from mimo_cmp.evaluation.table import controller_rows
+
     free, late, told = delay_response_times("nmpc_rti", dh, ("single_c4_1psi", "uniform_2psi"))
-    assert np.all(np.isfinite(free)) and np.all(told <= free + 0.06), (free, told)
-    assert not np.isfinite(late[0]) or late[0] > told[0] + 0.5, late
+    assert np.all(np.isfinite(free)) and np.all(told <= free + 0.06 + 1e-9), (free, told)
+    assert np.all(late <= free + 0.06 + 1e-9), (free, late)
+    entries = [e for e in S.suite(seed=0) if e.name == "single_c4_1psi"]
+    plain_late = controller_rows("nmpc_rti", make("nmpc_rti", dh, kf_adapt=None), entries, dh, default_plant,
+                                 delay=1)[0]["single_c4_1psi"]["response_time_s"]
+    assert not np.isfinite(plain_late) or plain_late > told[0] + 0.5, plain_late
 
 
 def test_step_runs_its_linear_algebra_on_one_blas_thread(rti):
@@ -581,15 +655,16 @@ def test_compiled_preparation_is_the_numpy_one(dh, monkeypatch):
 
 def test_move_blocking_table_sets_the_blocks_beside_a_command_per_sample(default_plant):
     """``move_blocking_table`` (``mimo-cmp run mpc_benchmark --rti-only``, table ``rti_blocking``): on the suite's
-    chamber-4 step and leak, the default blocks (28 QP commands) and a command per sample (80) respond within one
-    sample of each other, the coupling and the event IAE within 10 % (measured: equal response, 0.97 and 0.95), no
-    wall excess; a fault or unknown scenario is refused."""
+    chamber-4 step and leak, the default blocks (28 QP commands) respond no later than a command per sample (80) and
+    within one sample of it or faster (measured 0.11 against 0.15 s with the default filter; equal with the plain
+    one), the coupling and the event IAE within 10 % (measured: 1.00 and 0.95), no wall excess; a fault or unknown
+    scenario is refused."""
     from mimo_cmp.evaluation.mpc_speed import move_blocking_table
 
     df = move_blocking_table(default_plant, scenarios=["single_c4_1psi", "dist_leak_c1"])
     assert dict(zip(df.move_blocking, df.qp_commands)) == {"1-1-1-2-3-5-7": 28, "none": 80}
     b = df[df.move_blocking != "none"].set_index("scenario")
-    assert abs(b.loc["single_c4_1psi", "response_minus_unblocked_s"]) <= 0.011
+    assert b.loc["single_c4_1psi", "response_minus_unblocked_s"] <= 0.011
     assert 0.9 <= b.loc["single_c4_1psi", "coupling_over_unblocked"] <= 1.1
     assert 0.9 <= b.loc["dist_leak_c1", "iae_over_unblocked"] <= 1.1
     assert (df.dp_excess_peak_psi == 0).all() and (df.step_median_us > 0).all()

@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from mimo_cmp import metrics
+from mimo_cmp import metrics, validation
 from mimo_cmp.controllers.base import Controller
 from mimo_cmp.controllers.mpc import MPC
 from mimo_cmp.controllers.pi import IntegralSeparationPI
@@ -360,12 +360,14 @@ ESTIMATOR_KF_Q_D = (1.0, 1.0, 1.0, 1.0, 3.0, 10.0)
 ESTIMATOR_REFERENCES = ("pi_paper_t2", "lqi")
 
 
-def estimator_tradeoff_table(truth, *, horizon=20, seed=0, kf_q_p=ESTIMATOR_KF_Q_P, kf_q_d=ESTIMATOR_KF_Q_D):
+def estimator_tradeoff_table(truth, *, horizon=20, seed=0, kf_q_p=ESTIMATOR_KF_Q_P, kf_q_d=ESTIMATOR_KF_Q_D,
+                             kf_adapt=None):
     """The real-time NMPC's filter: coupling on the single-chamber steps against disturbance rejection.
 
     The real-time NMPC (designed on the design head of ``truth``, told each scenario's wall limit as the
     comparison tells it, :func:`~mimo_cmp.evaluation.table.told_limits`) with each filter tuning
-    ``(kf_q_p[i], kf_q_d[i])`` on the comparison's four single-chamber steps and three disturbance
+    ``(kf_q_p[i], kf_q_d[i])`` (the plain filter unless ``kf_adapt`` is given; with it ``kf_q_d`` is the
+    event level) on the comparison's four single-chamber steps and three disturbance
     scenarios (same noise seeds as the default comparison with ``seed``), and the paper's PI and LQI on the
     same. A larger ``kf_q_p`` lets the filter follow the measured pressures, so the neighbours of a stepped
     chamber are held closer, but the innovation then goes to the pressure states instead of the
@@ -380,6 +382,9 @@ def estimator_tradeoff_table(truth, *, horizon=20, seed=0, kf_q_p=ESTIMATOR_KF_Q
     kf_q_p, kf_q_d : sequence of float, kPa^2 per sample
         The pressures' process noise and the disturbance's random walk, in pairs (the same length; ``kf_q_d``
         > 0); ``kf_q_d = None``: :data:`~mimo_cmp.controllers.mpc.rti.RTI_KF_Q_D` for every one.
+    kf_adapt : DisturbanceAdaptation, optional
+        The filter's adaptation (default None: a sweep of fixed noises; the registered real-time NMPC has
+        :data:`~mimo_cmp.controllers.mpc.rti.RTI_KF_ADAPT`, :func:`estimator_adaptation_table`).
 
     Returns
     -------
@@ -413,7 +418,7 @@ def estimator_tradeoff_table(truth, *, horizon=20, seed=0, kf_q_p=ESTIMATOR_KF_Q
                      "event_iae_psi_s": r["event_iae_psi_s"] if e.group == "disturbance" else np.nan})
 
     for q, qd in zip(kf_q_p, kf_q_d):
-        rti = RTINMPC(head=design, horizon=horizon, kf_q_p=q, kf_q_d=qd).design()
+        rti = RTINMPC(head=design, horizon=horizon, kf_q_p=q, kf_q_d=qd, kf_adapt=kf_adapt).design()
         by_name, _, _ = controller_rows("nmpc_rti", rti, entries, design, truth)
         for e in entries:
             add("nmpc_rti", q, qd, e, by_name[e.name])
@@ -429,6 +434,92 @@ def estimator_tradeoff_table(truth, *, horizon=20, seed=0, kf_q_p=ESTIMATOR_KF_Q
     df["iae_over_best_reference"] = [r.event_iae_psi_s / best[r.scenario] if r.group == "disturbance" else np.nan
                                      for r in df.itertuples()]
     return df
+
+
+#: the noise seeds of :func:`estimator_adaptation_table` (the default comparison's is 0)
+ADAPTATION_SEEDS = (0, 1, 2, 3, 4, 5)
+
+
+def estimator_adaptation_table(truth, *, horizon=20, seeds=ADAPTATION_SEEDS, variants=None):
+    """The real-time NMPC with and without its filter's adaptation, over several noise seeds.
+
+    The coupling peak of a single-chamber step, read on the measured pressures, is a maximum over a few
+    hundred noisy samples of three neighbours: it moves by a few per cent with the noise's seed and is
+    quantised by the sensor's converter (0.00023 psi a count). This table says what the real-time NMPC's
+    filter (:class:`~mimo_cmp.controllers.mpc.estimation.DisturbanceAdaptation`) does beyond one seed:
+    each variant, and the paper's PI and LQI, on the comparison's four single-chamber steps and three
+    disturbances (told each scenario's wall limit as the comparison tells it) for every seed in ``seeds``.
+
+    Parameters
+    ----------
+    truth : Plant
+    horizon : int, samples
+    seeds : sequence of int
+        Suite seeds (:func:`mimo_cmp.scenarios.suite`).
+    variants : dict of str -> DisturbanceAdaptation or None, optional
+        Label to ``kf_adapt`` (default: ``{"adaptive": RTI_KF_ADAPT, "plain": None}``).
+
+    Returns
+    -------
+    DataFrame
+        One row per (seed, controller or variant, scenario): ``variant`` ("" for the references), the coupling
+        peak (psi) and response time (s) of the steps, the event IAE (psi s) of the disturbances,
+        ``coupling_over_pi`` (over the paper's PI's, same step and seed) and ``iae_over_best_reference``
+        (over the better of the PI's and LQI's, same disturbance and seed).
+    """
+    import pandas as pd
+
+    from mimo_cmp import scenarios as suite_mod
+    from mimo_cmp.controllers.mpc.rti import RTI_KF_ADAPT, RTINMPC
+    from mimo_cmp.evaluation.table import controller_rows
+    from mimo_cmp.registry import design_head, make
+
+    seeds = [validation.nonnegative_int("seed", s) for s in seeds]
+    if not seeds:
+        raise ValueError("seeds must name at least one seed")
+    variants = {"adaptive": RTI_KF_ADAPT, "plain": None} if variants is None else dict(variants)
+    if not variants:
+        raise ValueError("variants must name at least one filter")
+    design = design_head(truth)
+    rows = []
+    for seed in seeds:
+        entries = [e for e in suite_mod.suite(seed=seed) if e.group in ("single", "disturbance")]
+        runs = [(label, "nmpc_rti", RTINMPC(head=design, horizon=horizon, kf_adapt=a).design())
+                for label, a in variants.items()]
+        runs += [("", name, make(name, design)) for name in ESTIMATOR_REFERENCES]
+        for label, name, ctrl in runs:
+            by_name, _, _ = controller_rows(name, ctrl, entries, design, truth)
+            for e in entries:
+                r = by_name[e.name]
+                rows.append({"seed": seed, "controller": name, "variant": label, "scenario": e.name, "group": e.group,
+                             "coupling_peak_psi": r["coupling_peak_psi"] if e.group == "single" else np.nan,
+                             "response_time_s": r["response_time_s"] if e.group == "single" else np.nan,
+                             "event_iae_psi_s": r["event_iae_psi_s"] if e.group == "disturbance" else np.nan})
+    df = pd.DataFrame(rows)
+    ref = df[df.controller.isin(ESTIMATOR_REFERENCES)]
+    pi = ref[ref.controller == "pi_paper_t2"].set_index(["seed", "scenario"])["coupling_peak_psi"]
+    best = ref.groupby(["seed", "scenario"])["event_iae_psi_s"].min()
+    keys = list(zip(df.seed, df.scenario))
+    df["coupling_over_pi"] = np.where(df.group == "single", df.coupling_peak_psi / pi.reindex(keys).to_numpy(), np.nan)
+    df["iae_over_best_reference"] = np.where(df.group == "disturbance",
+                                             df.event_iae_psi_s / best.reindex(keys).to_numpy(), np.nan)
+    return df
+
+
+def adaptation_summary(df):
+    """Per variant of :func:`estimator_adaptation_table`: over all seeds, the coupling ratios' median and
+    maximum and how many steps exceed the PI's, and the event-IAE ratios' maximum per disturbance."""
+    import pandas as pd
+
+    out = []
+    for label, g in df[df.controller == "nmpc_rti"].groupby("variant", sort=False):
+        c = g[g.group == "single"].coupling_over_pi
+        row = {"variant": label, "n_seeds": g.seed.nunique(), "coupling_over_pi_median": float(c.median()),
+               "coupling_over_pi_max": float(c.max()), "steps_above_pi": int((c > 1.0).sum()), "n_steps": int(c.size)}
+        for sc, gi in g[g.group == "disturbance"].groupby("scenario"):
+            row[f"{sc}_iae_over_best_max"] = float(gi.iae_over_best_reference.max())
+        out.append(row)
+    return pd.DataFrame(out)
 
 
 #: the move blocks compared by :func:`move_blocking_table`: the default (``"auto"``) and a command per sample

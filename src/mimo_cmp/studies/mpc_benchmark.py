@@ -21,7 +21,8 @@ condensed QP, split into what can be done before the measurement and what cannot
 input and with the output disturbance model on the comparison's disturbance scenarios, and
 :func:`~mimo_cmp.evaluation.mpc_speed.estimator_tradeoff_table`: its filter's pressure process noise
 and disturbance random walk swept, coupling on the single-chamber steps against the event IAE of the
-disturbances; and :func:`~mimo_cmp.evaluation.mpc_speed.move_blocking_table`: the real-time NMPC with its
+disturbances; :func:`~mimo_cmp.evaluation.mpc_speed.estimator_adaptation_table`: the filter with and
+without its adaptation over noise seeds 0-5 (``--adaptation-only`` runs that alone); and :func:`~mimo_cmp.evaluation.mpc_speed.move_blocking_table`: the real-time NMPC with its
 default move blocking and with a command per sample on the comparison's steps and disturbances.
 
 Differential pressure. From a vented head (0 psi) to the radial profile
@@ -41,6 +42,8 @@ from mimo_cmp.evaluation.mpc_speed import (
     agreement_table,
     disturbance_model_table,
     dp_scenario,
+    adaptation_summary,
+    estimator_adaptation_table,
     estimator_tradeoff_table,
     dp_table,
     move_blocking_table,
@@ -66,11 +69,26 @@ def add_arguments(parser):
     parser.add_argument("--speed-only", action="store_true", help="only the speed table")
     parser.add_argument("--rti-only", action="store_true",
                         help="only the real-time NMPC tables (against the NMPC and the DAQP MPC; its QP solvers)")
+    parser.add_argument("--adaptation-only", action="store_true",
+                        help="only the real-time NMPC's filter with and without its adaptation, over noise seeds 0-5")
     parser.add_argument("--rti-horizon", type=int, default=20, help="horizon of the real-time NMPC tables (default 20)")
     parser.add_argument("--osqp-costs", action="store_true",
                         help="also the OSQP cost breakdown (replay of the speed scenario's QPs, N = first horizon)")
     parser.add_argument("--design-model", choices=("linearised", "paper"), default="linearised",
                         help="design model of the speed table (default: the 15-state linearised head)")
+
+
+def _adaptation(ctx, args, plant):
+    """The real-time NMPC's filter with and without its adaptation over the noise seeds (about 3 minutes)."""
+    N = getattr(args, "rti_horizon", 20)
+    df = estimator_adaptation_table(plant, horizon=N)
+    ctx.write_table("rti_adaptation", df,
+                    title=f"The real-time NMPC (N = {N}) with and without its filter's adaptation, the paper's PI and "
+                          "LQI, over noise seeds: coupling peak (psi) on the single-chamber steps, event IAE (psi s) "
+                          "on the disturbances, ratios to the PI's and to the better reference's")
+    ctx.write_table("rti_adaptation_summary", adaptation_summary(df),
+                    title="Over every seed: coupling over the PI's (median, max, steps above it) and the largest event "
+                          "IAE over the better reference's, per variant")
 
 
 def _rti(ctx, args, plant, duration):
@@ -93,6 +111,7 @@ def _rti(ctx, args, plant, duration):
                               "kf_q_d, kPa^2 per sample): coupling "
                               "peak on the single-chamber steps (psi) against event IAE on the disturbances (psi s), "
                               "beside the paper's PI and LQI")
+        _adaptation(ctx, args, plant)
         ctx.write_table("rti_blocking", move_blocking_table(plant, horizon=N, seed=ctx.seed),
                         title="The real-time NMPC with its default move blocking and with a command per sample on the "
                               "comparison's steps and disturbances: response time (s), coupling peak (psi), event IAE "
@@ -102,6 +121,10 @@ def _rti(ctx, args, plant, duration):
 def run(ctx, args):
     plant = Plant.default()
     duration = 1.0 if ctx.quick else 4.0
+    if getattr(args, "adaptation_only", False):
+        ctx.record(plant=plant.to_dict())
+        _adaptation(ctx, args, plant)
+        return
     if getattr(args, "rti_only", False):
         ctx.record(plant=plant.to_dict())
         _rti(ctx, args, plant, duration)

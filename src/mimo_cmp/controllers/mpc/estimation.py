@@ -57,6 +57,8 @@ steady-state covariance of the linearisation there, so that a start is bumpless.
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from types import SimpleNamespace
 
 import numpy as np
@@ -68,7 +70,7 @@ from mimo_cmp.plants import head as _head
 from mimo_cmp.plants.linear import LinearModel
 from mimo_cmp.plants.params import HeadParams, Plant
 
-__all__ = ["DISTURBANCE_MODELS", "ExtendedKalmanFilter", "FilterStep", "PredictionModel", "StageEvaluator", "head_parameter_vector"]
+__all__ = ["DISTURBANCE_MODELS", "DisturbanceAdaptation", "ExtendedKalmanFilter", "FilterStep", "PredictionModel", "StageEvaluator", "head_parameter_vector"]
 
 N_U = 4
 #: Disturbance models of :class:`PredictionModel`: a step on each measured pressure (kPa) or an
@@ -290,9 +292,10 @@ class FilterStep:
         return self.compiled.describe()
 
     def caller(self, Q, R):
-        """``call(x, v, d, P_prior, L, w, joseph) -> (x_next, P_prior_next, L_next)`` for the process noise ``Q``
-        (diagonal, nz x nz) and measurement noise ``R`` (4 x 4), with its own buffers (fresh arrays are returned:
-        the filter keeps them)."""
+        """``call(x, v, d, P_prior, L, w, joseph[, q]) -> (x_next, P_prior_next, L_next)`` for the process noise
+        ``Q`` (diagonal, nz x nz) and measurement noise ``R`` (4 x 4), with its own buffers (fresh arrays are
+        returned: the filter keeps them). ``q`` (nz,), when given, replaces ``diag(Q)`` from this call on (an
+        adaptive filter's process noise)."""
         nx, nz = self.nx, self.nz
         q, R = np.ascontiguousarray(np.diag(Q), dtype=float), np.asarray(R, dtype=float)
         if self.mode == "compiled":
@@ -306,7 +309,9 @@ class FilterStep:
             i = raw.inputs
             o = raw.outputs
 
-            def call(x, v, d, P, L, w, joseph):
+            def call(x, v, d, P, L, w, joseph, q=None):
+                if q is not None:
+                    i[7][:] = q
                 i[0][:] = x
                 i[1][:] = v
                 i[2][:] = d
@@ -321,8 +326,12 @@ class FilterStep:
         fn = self.compiled.function
         extra = [] if self._params is None else [self._params]
 
-        def call_vm(x, v, d, P, L, w, joseph):
-            xn, Pn, Ln = fn(x, v, d, P, L, w, float(joseph), q, R, *extra)
+        q_vm = [q]
+
+        def call_vm(x, v, d, P, L, w, joseph, q=None):
+            if q is not None:
+                q_vm[0] = np.array(q, dtype=float)
+            xn, Pn, Ln = fn(x, v, d, P, L, w, float(joseph), q_vm[0], R, *extra)
             return np.asarray(xn).ravel(), np.asarray(Pn), np.asarray(Ln)
 
         return call_vm
@@ -598,6 +607,62 @@ class PredictionModel:
         return self.C @ x + self.Cd @ d + self.y_off
 
 
+@dataclass(frozen=True)
+class DisturbanceAdaptation:
+    """Innovation-scheduled disturbance noise of :class:`ExtendedKalmanFilter`: quiet at rest, fast on an event.
+
+    A random-walk disturbance that is fast enough to reject a supply drop or a leak within a few
+    samples also passes the sensor's noise to the commands at rest. With an adaptation, each zone's
+    random-walk variance follows whether that zone's innovations have a mean: a disturbance the
+    estimate does not yet explain biases them, the sensor's noise does not. Before each prediction
+    the last innovation ``e`` (kPa) joins an exponential average ``m += (e - m) / n_avg``, scored in
+    units of that average's variance under white noise of the filter's measurement variance ``r``,
+    ``s = m^2 (2 n_avg - 1) / r`` (about chi-square with one degree of freedom at rest). The score
+    sets a weight ``w = clip((s - score_low) / (score_high - score_low), 0, 1)`` which falls by at
+    most ``1 / n_release`` per sample (an event's correction is finished at the event level, not
+    dropped when its innovations first look white), and the zone's variance is
+    ``q_d quiet_ratio^(1 - w)``: ``quiet_ratio q_d`` at rest, the filter's ``q_d`` on an event. The covariance
+    and the gain follow the variance used (the filter's own equations). The defaults are the real-time
+    NMPC's (``docs/mpc.md``, "Quiet at rest, fast on an event": how they were chosen).
+
+    Parameters
+    ----------
+    quiet_ratio : float in (0, 1]
+        Random-walk variance at rest, as a fraction of the filter's ``q_d`` (1: the plain filter).
+    n_avg : float, samples
+        Averaging of the innovations (>= 1; 1: the last sample's alone).
+    score_low, score_high : float
+        Score at which the variance starts to rise, and at which it reaches the event level
+        (``0 < score_low < score_high``).
+    n_release : float, samples
+        The weight's fastest fall from 1 to 0 (>= 1; 1: it follows the score).
+    """
+
+    quiet_ratio: float = 0.01
+    n_avg: float = 4.0
+    score_low: float = 2.0
+    score_high: float = 9.0
+    n_release: float = 25.0
+
+    def __post_init__(self):
+        validation.real("quiet_ratio", self.quiet_ratio, lo=0.0, lo_open=True, hi=1.0)
+        validation.real("n_avg", self.n_avg, lo=1.0, unit="samples")
+        validation.real("n_release", self.n_release, lo=1.0, unit="samples")
+        validation.positive("score_low", self.score_low)
+        if not (validation.positive("score_high", self.score_high) > self.score_low):
+            raise validation.InputValueError(f"score_high must exceed score_low, got score_low={self.score_low!r}, "
+                                             f"score_high={self.score_high!r}")
+
+    def to_dict(self) -> dict:
+        """The fields (for manifests)."""
+        return dataclasses.asdict(self)
+
+    def weight(self, score):
+        """Position between the quiet (0) and the event (1) level for a ``score`` (4,), on the log scale."""
+        return np.clip((np.asarray(score, dtype=float) - self.score_low) / (self.score_high - self.score_low),
+                       0.0, 1.0)
+
+
 class ExtendedKalmanFilter:
     """Extended Kalman filter on ``z = [x; d]`` of a :class:`PredictionModel` (see the module docstring).
 
@@ -614,6 +679,9 @@ class ExtendedKalmanFilter:
         After each correction, make the estimate physical (:meth:`PredictionModel.project`, with
         the last command applied); the covariance is left as the filter computed it. Without
         limits in the model (a linear model) there is nothing to project.
+    adapt : DisturbanceAdaptation, optional
+        Schedule each zone's disturbance variance between ``adapt.quiet_ratio q_d`` and ``q_d`` on its
+        innovations (None: ``q_d`` always, the plain filter).
 
     Attributes
     ----------
@@ -624,9 +692,13 @@ class ExtendedKalmanFilter:
     gain : (nx + 4, 4) ndarray
         Gain ``L`` of the coming measurement update.
     P_prior : (nx + 4, nx + 4) ndarray
+    score : (4,) ndarray or None
+        The adaptation's score of each zone's averaged innovation (None without ``adapt``).
+    q_d_now : (4,) ndarray
+        The disturbance variance of the coming prediction (the disturbance's unit squared per sample).
     """
 
-    def __init__(self, model: PredictionModel, *, q_x, q_d, r, project=True):
+    def __init__(self, model: PredictionModel, *, q_x, q_d, r, project=True, adapt=None):
         if not isinstance(model, PredictionModel):
             raise TypeError(f"model must be a PredictionModel, got {type(model).__name__}")
         self.model = model
@@ -634,7 +706,19 @@ class ExtendedKalmanFilter:
         qx = validation.per_element("q_x", q_x, nx, lo=0.0)
         qd = validation.per_element("q_d", q_d, N_U, lo=0.0, lo_open=True)
         self.r = validation.positive("r", r, unit="kPa^2")
+        if adapt is not None and not isinstance(adapt, DisturbanceAdaptation):
+            raise TypeError(f"adapt must be a DisturbanceAdaptation or None, got {type(adapt).__name__}")
+        self.adapt = adapt
+        self._qd_event = qd
+        if adapt is not None:
+            quiet = qd * adapt.quiet_ratio
+            self._log_qd = np.log(quiet), -np.log(adapt.quiet_ratio)  # log of the quiet level; up to the event's
+            qd = quiet  # at rest to start
+        self.score = None
+        self._e_avg = None
         self.Q = np.diag(np.concatenate([qx, qd]))
+        self._q = np.diag(self.Q).copy()
+        self.q_d_now = self._q[nx:]
         self.R = self.r * np.eye(N_U)
         self.H = np.hstack([model.C, model.Cd])
         self._nz = nx + N_U
@@ -701,6 +785,9 @@ class ExtendedKalmanFilter:
         self._set_gain(P)
         self._innovation = np.zeros(N_U)
         self._u_last = np.array(u0, dtype=float)
+        if self.adapt is not None:
+            self.score, self._e_avg, self._w = np.zeros(N_U), np.zeros(N_U), np.zeros(N_U)
+            self._q[:] = np.diag(self.Q)
 
     def innovation(self, y):
         """``y - C x^- - Cd d^- - y_off`` (4,), kPa: the new information in a measurement."""
@@ -746,7 +833,15 @@ class ExtendedKalmanFilter:
         u = np.asarray(u, dtype=float)
         self._u_last = u
         held = self._d_weight is not None
+        if self.adapt is not None:  # the disturbance variance of this prediction, from the last innovation
+            a = self.adapt
+            self._e_avg += (self._innovation - self._e_avg) / a.n_avg
+            self.score = self._e_avg * self._e_avg * ((2.0 * a.n_avg - 1.0) / self.r)
+            self._w = np.maximum(a.weight(self.score), self._w - 1.0 / a.n_release)
+            lq0, dlq = self._log_qd
+            self._q[self.model.nx:] = np.exp(lq0 + self._w * dlq)
         xn, self.P_prior, self.gain = self._step(self.x, self.model.command(u, self.d), self.d, self.P_prior,
-                                                 self.gain, self._d_weight if held else self._ones, held)
+                                                 self.gain, self._d_weight if held else self._ones, held,
+                                                 None if self.adapt is None else self._q)
         self.x_prior, self.d_prior = xn, self.d.copy()
         return self.x_prior, self.d_prior

@@ -130,7 +130,7 @@ from mimo_cmp.controllers.base import (
 )
 from mimo_cmp.controllers.mpc import kernels as _kernels
 from mimo_cmp.controllers.mpc.controller import DRIVER_SETTINGS
-from mimo_cmp.controllers.mpc.estimation import ExtendedKalmanFilter, PredictionModel
+from mimo_cmp.controllers.mpc.estimation import DisturbanceAdaptation, ExtendedKalmanFilter, PredictionModel
 from mimo_cmp.controllers.mpc.formulation import MPCSettings
 from mimo_cmp.controllers.mpc.nmpc import (
     DEFAULT_NMPC_DISTURBANCE,
@@ -143,7 +143,7 @@ from mimo_cmp.plants.linear import LinearModel
 from mimo_cmp.plants.params import HeadParams, Plant
 
 __all__ = ["DEFAULT_DAQP_SETTINGS", "DEFAULT_DISTURBANCE_HOLD", "DEFAULT_DISTURBANCE_RELEASE", "HOLD_SCOPES", "RTINMPC",
-           "RTIStepInfo", "RTI_KF_Q_D", "RTI_MOVE_BLOCKS", "default_move_blocks"]
+           "RTIStepInfo", "RTI_KF_ADAPT", "RTI_KF_Q_D", "RTI_MOVE_BLOCKS", "default_move_blocks"]
 
 N_U = 4
 N_WALL = 3
@@ -172,6 +172,13 @@ DEFAULT_HOLD_MIN_STEP = psi_to_kpa(0.4)
 #: estimate runs away while the walls saturate); 1.0 gives 0.34 s and no excess, the same steps, and event IAEs
 #: 15-23 % higher (supply drop 0.0212, leak 0.0019, pad load 0.0392 psi s; comparison judge, seed 0)
 RTI_KF_Q_D = 1.0
+#: default :attr:`RTINMPC.kf_adapt`: the estimator's disturbance noise scheduled on its innovations, 1 % of
+#: :data:`RTI_KF_Q_D` at rest (0.01 kPa^2 per sample) and all of it on an event. With the plain filter (``kf_adapt=None``) the sensor's noise reaches the
+#: commands (43-54 mV std at rest against the paper's PI's 11-25) and the single-chamber steps' coupling peaks are
+#: 1.00 / 1.19 / 0.94 / 1.05x the PI's; with it 1.00 / 1.00 / 0.97 / 1.00x, the event IAEs 0.65 / 1.18 / 1.25x the
+#: best other controller's (supply drop, leak, pad load; comparison judge, seed 0; ``docs/mpc.md``, "Quiet at rest,
+#: fast on an event")
+RTI_KF_ADAPT = DisturbanceAdaptation()
 #: the default move blocks at the registered horizon (20 samples; :func:`default_move_blocks`): 7 blocks, 28 commands
 #: in the QP instead of 80. On the comparison's suite every response time is the one without blocking, the coupling
 #: peaks and disturbance IAEs within a few per cent (``docs/mpc.md``, table ``rti_blocking``); with the compiled
@@ -256,13 +263,15 @@ class _Member:
     """Per-run state: estimator, linearisation trajectory, prepared QP, last plan, warm start."""
 
     __slots__ = ("M", "Psi", "St", "Ub", "Xb", "age", "ekf", "kern", "last_qp", "pending", "plan", "prep", "r_adm",
-                 "r_key", "r_last", "sense", "settled", "since_change", "slack", "t_feedback", "t_prep", "u_prev")
+                 "r_key", "r_last", "sense", "settled", "since_change", "slack", "t_feedback", "t_prep", "u_prev",
+                 "vented")
 
     def __init__(self):
         self.plan, self.age, self.sense, self.prep, self.slack = None, 0, None, None, np.nan
         self.pending, self.Psi = None, None  # commands computed but not yet applied (delay); their sensitivity
         self.r_last, self.since_change = None, np.full(N_U, np.inf)
         self.r_key, self.r_adm, self.settled = None, None, False  # the last set pressures (bytes), their targets
+        self.vented = None  # the zones whose set pressure is 0 (their disturbance estimates held), or None: none
         self.St = self.M = self.last_qp = None
         self.kern = None  # the compiled kernels bound to this member's arrays (RTINMPC._bind)
         self.t_feedback = self.t_prep = 0.0
@@ -287,8 +296,11 @@ class RTINMPC(LoopedController):
         The extended Kalman filter's process noise of the model states, the disturbance's
         random-walk variance *in pressure units* (kPa^2 per sample; for the input model
         divided by the square of the valve gain; default :data:`RTI_KF_Q_D`, with the disturbance hold;
-        the converged NMPC's is :data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_D`) and the measurement
-        noise variance (kPa^2).
+        the converged NMPC's is :data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_D`; with ``kf_adapt`` the
+        level on an event) and the measurement noise variance (kPa^2).
+    kf_adapt : DisturbanceAdaptation or None
+        Schedule each zone's disturbance variance on its innovations, between ``kf_adapt.quiet_ratio kf_q_d`` at
+        rest and ``kf_q_d`` on an event (default :data:`RTI_KF_ADAPT`); None: ``kf_q_d`` always.
     kf_q_p : float, kPa^2
         The filter's process noise of the chamber pressures, per sample (default
         :data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_P`).
@@ -307,6 +319,11 @@ class RTINMPC(LoopedController):
     hold_min_step : float, kPa
         Smallest change of a zone's set pressure (from one sample to the next; at the first sample:
         from the start pressure) that starts a hold (default :data:`DEFAULT_HOLD_MIN_STEP`, 0.4 psi).
+    vent_hold : bool
+        Hold the disturbance estimate of every zone whose set pressure is 0 (vented) for as long as it is
+        (default True): at the vent the chamber sits at atmospheric pressure whatever its valve's offset, so
+        the readings say nothing about it, and a filter that follows their noise opens the valve (a
+        disturbance estimate's windup at the physical limit).
     delay : int, samples
         Computation delay to compensate: the command computed at sample ``k`` reaches the valves at
         ``k + delay`` (a head that applies each command at the next sample tick: 1; the simulator's
@@ -334,14 +351,19 @@ class RTINMPC(LoopedController):
 
     def __init__(self, *, head=None, horizon=20, kf_q_p=NMPC_KF_Q_P, disturbance_hold=DEFAULT_DISTURBANCE_HOLD,
                  disturbance_release=DEFAULT_DISTURBANCE_RELEASE, hold_scope=HOLD_SCOPES[0],
-                 hold_min_step=DEFAULT_HOLD_MIN_STEP, delay=0, move_blocking="auto", n_substeps=1,
-                 smooth_flow=DEFAULT_SMOOTH_FLOW, solver_settings=None, dt=0.01, u_min=0.0, u_max=10.0, **settings):
+                 hold_min_step=DEFAULT_HOLD_MIN_STEP, vent_hold=True, delay=0, move_blocking="auto", n_substeps=1,
+                 smooth_flow=DEFAULT_SMOOTH_FLOW, kf_adapt=RTI_KF_ADAPT, solver_settings=None, dt=0.01, u_min=0.0,
+                 u_max=10.0, **settings):
         super().__init__(dt=dt, u_min=u_min, u_max=u_max)
         self.delay = validation.nonnegative_int("delay", delay)
+        if kf_adapt is not None and not isinstance(kf_adapt, DisturbanceAdaptation):
+            raise TypeError(f"kf_adapt must be a DisturbanceAdaptation or None, got {type(kf_adapt).__name__}")
+        self.kf_adapt = kf_adapt
         self.disturbance_hold = validation.nonnegative("disturbance_hold", disturbance_hold, unit="s")
         self.disturbance_release = validation.nonnegative("disturbance_release", disturbance_release, unit="s")
         self.hold_scope = validation.choice("hold_scope", hold_scope, HOLD_SCOPES)
         self.hold_min_step = validation.positive("hold_min_step", hold_min_step, unit="kPa")
+        self.vent_hold = validation.boolean("vent_hold", vent_hold)
         unknown = set(settings) - set(MPCSettings.__dataclass_fields__)
         if unknown:
             raise ValueError(f"unknown RTI NMPC hyperparameter(s) {sorted(unknown)}; "
@@ -381,9 +403,11 @@ class RTINMPC(LoopedController):
     def hyperparameters(self):
         return {"head": self.head, "horizon": self.settings.horizon, "kf_q_p": self.kf_q_p,
                 "disturbance_hold": self.disturbance_hold, "disturbance_release": self.disturbance_release,
-                "hold_scope": self.hold_scope, "hold_min_step": self.hold_min_step, "delay": self.delay,
+                "hold_scope": self.hold_scope, "hold_min_step": self.hold_min_step, "vent_hold": self.vent_hold,
+                "delay": self.delay,
                 "move_blocking": self.move_blocking, "n_substeps": self.n_substeps,
-                "smooth_flow": self.smooth_flow, "solver_settings": dict(self.solver_settings), "dt": self.dt,
+                "smooth_flow": self.smooth_flow, "kf_adapt": self.kf_adapt,
+                "solver_settings": dict(self.solver_settings), "dt": self.dt,
                 "u_min": self.u_min, "u_max": self.u_max,
                 **{k: v for k, v in self.settings.to_dict().items() if k != "horizon"}}
 
@@ -395,8 +419,10 @@ class RTINMPC(LoopedController):
                 "decision_commands": "one per sample" if self.blocks is None else
                                      f"one per block of {list(self.blocks)} samples",
                 "estimator": "extended Kalman filter, disturbance model " + self.settings.disturbance,
+                "estimator_adaptation": "none (kf_q_d always)" if self.kf_adapt is None else self.kf_adapt.to_dict(),
                 "disturbance_hold": {"hold_s": self.disturbance_hold, "release_s": self.disturbance_release,
-                                     "scope": self.hold_scope, "min_step_kpa": self.hold_min_step},
+                                     "scope": self.hold_scope, "min_step_kpa": self.hold_min_step,
+                                     "vented_zones": self.vent_hold},
                 "sensitivities": self._eval.describe(),
                 "condensing": ("BLAS products per stage (NumPy)" if not self._blocked else
                                _kernels.describe(self._condense, self._prepk)),
@@ -546,7 +572,7 @@ class RTINMPC(LoopedController):
     def _new_filter(self):
         s = self.settings
         q_x, q_d = filter_noise(self.model, s, self.kf_q_p)
-        return ExtendedKalmanFilter(self.model, q_x=q_x, q_d=q_d, r=s.kf_r)
+        return ExtendedKalmanFilter(self.model, q_x=q_x, q_d=q_d, r=s.kf_r, adapt=self.kf_adapt)
 
     def _init_member(self, b, y):
         y0, u0 = self._member_start(b, y)
@@ -880,6 +906,16 @@ class RTINMPC(LoopedController):
         return MemberStep(u, status, fallback, iters, t2 - t0, slack, clipped)
 
     def _disturbance_weight(self, m, r_adm, same=False):
+        """:meth:`_hold_weight`, and 0 for every zone whose set pressure is 0 (:attr:`vent_hold`)."""
+        w = self._hold_weight(m, r_adm, same)
+        if not same and self.vent_hold:
+            vented = r_adm <= 0.0
+            m.vented = vented if vented.any() else None
+        if m.vented is None:
+            return w
+        return np.where(m.vented, 0.0, w)
+
+    def _hold_weight(self, m, r_adm, same=False):
         """Weight of each zone's disturbance correction this sample: 0 for :attr:`disturbance_hold` s after the
         zone's set pressure (:attr:`hold_scope` ``"stepped"``) or any zone's (``"all"``) steps by
         :attr:`hold_min_step` or more, then rising linearly to 1 over :attr:`disturbance_release` s.
