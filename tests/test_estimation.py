@@ -309,5 +309,5 @@ def test_adaptation_settings_are_checked(lin):
     pm = PredictionModel.linear(lin, dt=0.01, disturbance="output")
     with pytest.raises(TypeError, match="DisturbanceAdaptation"):
         ExtendedKalmanFilter(pm, q_x=1e-4, q_d=1e-2, r=1e-4, adapt={"q_quiet": 1e-3})
-    assert DisturbanceAdaptation().to_dict() == {"quiet_ratio": 0.01, "n_avg": 4.0, "score_low": 2.0, "score_high": 9.0,
+    assert DisturbanceAdaptation().to_dict() == {"quiet_ratio": 0.02, "n_avg": 4.0, "score_low": 2.0, "score_high": 9.0,
                                                  "n_release": 25.0}

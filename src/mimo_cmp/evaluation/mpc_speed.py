@@ -23,6 +23,7 @@ import numpy as np
 from mimo_cmp import metrics, validation
 from mimo_cmp.controllers.base import Controller
 from mimo_cmp.controllers.mpc import MPC
+from mimo_cmp.controllers.mpc.nmpc import NMPC_KF_Q_P
 from mimo_cmp.controllers.pi import IntegralSeparationPI
 from mimo_cmp.evaluation.realtime import reference_us
 from mimo_cmp.plants.linear import linearize, paper_model
@@ -438,6 +439,9 @@ def estimator_tradeoff_table(truth, *, horizon=20, seed=0, kf_q_p=ESTIMATOR_KF_Q
 
 #: the noise seeds of :func:`estimator_adaptation_table` (the default comparison's is 0)
 ADAPTATION_SEEDS = (0, 1, 2, 3, 4, 5)
+#: the real-time NMPC's filters compared by :func:`estimator_adaptation_table`: the registered one, and the plain
+#: filter with the converged NMPC's pressure process noise (the default before the adaptation)
+ADAPTATION_VARIANTS = {"adaptive": {}, "plain": {"kf_adapt": None, "kf_q_p": NMPC_KF_Q_P}}
 
 
 def estimator_adaptation_table(truth, *, horizon=20, seeds=ADAPTATION_SEEDS, variants=None):
@@ -456,8 +460,9 @@ def estimator_adaptation_table(truth, *, horizon=20, seeds=ADAPTATION_SEEDS, var
     horizon : int, samples
     seeds : sequence of int
         Suite seeds (:func:`mimo_cmp.scenarios.suite`).
-    variants : dict of str -> DisturbanceAdaptation or None, optional
-        Label to ``kf_adapt`` (default: ``{"adaptive": RTI_KF_ADAPT, "plain": None}``).
+    variants : dict of str -> dict, optional
+        Label to the real-time NMPC's keyword overrides (default :data:`ADAPTATION_VARIANTS`: the registered
+        filter, and the plain filter with the converged NMPC's ``kf_q_p``, the default before the adaptation).
 
     Returns
     -------
@@ -470,22 +475,22 @@ def estimator_adaptation_table(truth, *, horizon=20, seeds=ADAPTATION_SEEDS, var
     import pandas as pd
 
     from mimo_cmp import scenarios as suite_mod
-    from mimo_cmp.controllers.mpc.rti import RTI_KF_ADAPT, RTINMPC
+    from mimo_cmp.controllers.mpc.rti import RTINMPC
     from mimo_cmp.evaluation.table import controller_rows
     from mimo_cmp.registry import design_head, make
 
     seeds = [validation.nonnegative_int("seed", s) for s in seeds]
     if not seeds:
         raise ValueError("seeds must name at least one seed")
-    variants = {"adaptive": RTI_KF_ADAPT, "plain": None} if variants is None else dict(variants)
-    if not variants:
-        raise ValueError("variants must name at least one filter")
+    variants = dict(ADAPTATION_VARIANTS if variants is None else variants)
+    if not variants or not all(isinstance(kw, dict) for kw in variants.values()):
+        raise ValueError("variants must map at least one label to a dict of the real-time NMPC's keyword overrides")
     design = design_head(truth)
     rows = []
     for seed in seeds:
         entries = [e for e in suite_mod.suite(seed=seed) if e.group in ("single", "disturbance")]
-        runs = [(label, "nmpc_rti", RTINMPC(head=design, horizon=horizon, kf_adapt=a).design())
-                for label, a in variants.items()]
+        runs = [(label, "nmpc_rti", RTINMPC(head=design, horizon=horizon, **kw).design())
+                for label, kw in variants.items()]
         runs += [("", name, make(name, design)) for name in ESTIMATOR_REFERENCES]
         for label, name, ctrl in runs:
             by_name, _, _ = controller_rows(name, ctrl, entries, design, truth)

@@ -638,7 +638,7 @@ class DisturbanceAdaptation:
         The weight's fastest fall from 1 to 0 (>= 1; 1: it follows the score).
     """
 
-    quiet_ratio: float = 0.01
+    quiet_ratio: float = 0.02
     n_avg: float = 4.0
     score_low: float = 2.0
     score_high: float = 9.0

@@ -135,7 +135,6 @@ from mimo_cmp.controllers.mpc.formulation import MPCSettings
 from mimo_cmp.controllers.mpc.nmpc import (
     DEFAULT_NMPC_DISTURBANCE,
     DEFAULT_SMOOTH_FLOW,
-    NMPC_KF_Q_P,
     AdmissibleReferences,
     filter_noise,
 )
@@ -143,7 +142,7 @@ from mimo_cmp.plants.linear import LinearModel
 from mimo_cmp.plants.params import HeadParams, Plant
 
 __all__ = ["DEFAULT_DAQP_SETTINGS", "DEFAULT_DISTURBANCE_HOLD", "DEFAULT_DISTURBANCE_RELEASE", "HOLD_SCOPES", "RTINMPC",
-           "RTIStepInfo", "RTI_KF_ADAPT", "RTI_KF_Q_D", "RTI_MOVE_BLOCKS", "default_move_blocks"]
+           "RTIStepInfo", "RTI_KF_ADAPT", "RTI_KF_Q_D", "RTI_KF_Q_P", "RTI_MOVE_BLOCKS", "default_move_blocks"]
 
 N_U = 4
 N_WALL = 3
@@ -172,13 +171,19 @@ DEFAULT_HOLD_MIN_STEP = psi_to_kpa(0.4)
 #: estimate runs away while the walls saturate); 1.0 gives 0.34 s and no excess, the same steps, and event IAEs
 #: 15-23 % higher (supply drop 0.0212, leak 0.0019, pad load 0.0392 psi s; comparison judge, seed 0)
 RTI_KF_Q_D = 1.0
-#: default :attr:`RTINMPC.kf_adapt`: the estimator's disturbance noise scheduled on its innovations, 1 % of
-#: :data:`RTI_KF_Q_D` at rest (0.01 kPa^2 per sample) and all of it on an event. With the plain filter (``kf_adapt=None``) the sensor's noise reaches the
-#: commands (43-54 mV std at rest against the paper's PI's 11-25) and the single-chamber steps' coupling peaks are
-#: 1.00 / 1.19 / 0.94 / 1.05x the PI's; with it 1.00 / 1.00 / 0.97 / 1.00x, the event IAEs 0.65 / 1.18 / 1.25x the
-#: best other controller's (supply drop, leak, pad load; comparison judge, seed 0; ``docs/mpc.md``, "Quiet at rest,
-#: fast on an event")
-RTI_KF_ADAPT = DisturbanceAdaptation()
+#: default :attr:`RTINMPC.kf_adapt`: the estimator's disturbance noise scheduled on its innovations, 2 % of
+#: :data:`RTI_KF_Q_D` at rest (0.02 kPa^2 per sample) and all of it on an event. With the plain filter
+#: (``kf_adapt=None``, ``kf_q_p`` 1e-3) the sensor's noise reaches the commands (43-54 mV std at rest against the
+#: paper's PI's 11-25 mV) and the single-chamber steps' coupling peaks are 1.00 / 1.19 / 0.94 / 1.05x the PI's; with
+#: it (and :data:`RTI_KF_Q_P`) 1.00 / 1.00 / 0.92 / 1.00x, the event IAEs 0.73 / 1.28 / 1.29x the better of the PI's
+#: and LQI's (supply drop, leak, pad load; comparison judge, seed 0; over noise seeds 0-5: 2 of 24 steps above the
+#: PI's, every event IAE within 1.48x; ``docs/mpc.md``, "Quiet at rest, fast on an event")
+RTI_KF_ADAPT = DisturbanceAdaptation(quiet_ratio=0.02)
+#: default :attr:`RTINMPC.kf_q_p` with :data:`RTI_KF_ADAPT`, kPa^2 per sample: twice the converged NMPC's
+#: :data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_P`; with the quiet disturbance the pressure states take more of
+#: a slow model error (the membrane's creep after a neighbour's step), and the held zones stay closer to their set
+#: pressures (``docs/mpc.md``: the grid it was chosen on)
+RTI_KF_Q_P = 2e-3
 #: the default move blocks at the registered horizon (20 samples; :func:`default_move_blocks`): 7 blocks, 28 commands
 #: in the QP instead of 80. On the comparison's suite every response time is the one without blocking, the coupling
 #: peaks and disturbance IAEs within a few per cent (``docs/mpc.md``, table ``rti_blocking``); with the compiled
@@ -302,8 +307,8 @@ class RTINMPC(LoopedController):
         Schedule each zone's disturbance variance on its innovations, between ``kf_adapt.quiet_ratio kf_q_d`` at
         rest and ``kf_q_d`` on an event (default :data:`RTI_KF_ADAPT`); None: ``kf_q_d`` always.
     kf_q_p : float, kPa^2
-        The filter's process noise of the chamber pressures, per sample (default
-        :data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_P`).
+        The filter's process noise of the chamber pressures, per sample (default :data:`RTI_KF_Q_P`; the
+        converged NMPC's is :data:`~mimo_cmp.controllers.mpc.nmpc.NMPC_KF_Q_P`).
     disturbance_hold : float, s
         After the set pressure of a zone changes, the disturbance estimates of :attr:`hold_scope` are held
         (their Kalman correction not applied; the states are still corrected) for this long, so that the
@@ -349,7 +354,7 @@ class RTINMPC(LoopedController):
     name = "nmpc_rti"
     capabilities = Capabilities(batched=False, settings=DRIVER_SETTINGS, cost="moderate")
 
-    def __init__(self, *, head=None, horizon=20, kf_q_p=NMPC_KF_Q_P, disturbance_hold=DEFAULT_DISTURBANCE_HOLD,
+    def __init__(self, *, head=None, horizon=20, kf_q_p=RTI_KF_Q_P, disturbance_hold=DEFAULT_DISTURBANCE_HOLD,
                  disturbance_release=DEFAULT_DISTURBANCE_RELEASE, hold_scope=HOLD_SCOPES[0],
                  hold_min_step=DEFAULT_HOLD_MIN_STEP, vent_hold=True, delay=0, move_blocking="auto", n_substeps=1,
                  smooth_flow=DEFAULT_SMOOTH_FLOW, kf_adapt=RTI_KF_ADAPT, solver_settings=None, dt=0.01, u_min=0.0,
