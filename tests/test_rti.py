@@ -251,10 +251,10 @@ def test_vented_chamber_stays_vented(rti, default_plant):
     """Chambers held at 0 psi beside chambers at 3.5 psi, although the noise reads below 0 kPa about half of the
     time. By default their disturbance estimates are held while they are vented (``vent_hold``: at the vent the
     readings say nothing about a valve's offset) and their true pressure stays at 0 (below 1e-5 psi; measured
-    1.6e-7). Without the hold the estimate is still kept physical and the pressure stays within 0.005 psi
-    (measured 0.0033; the plain filter 0.0013); without the hold and without the projection the filter follows
-    the noise below 0 and the controller lifts the chambers by twice as much or more (measured 0.0077; the
-    plain filter 0.0135)."""
+    1.3e-7). Without the hold the estimate is still kept physical and the pressure stays within 0.005 psi
+    (measured 0.0033; the plain filter with ``kf_q_p`` 1e-3, the default before, 0.0013); without the hold and
+    without the projection the filter follows the noise below 0 and the controller lifts the chambers by twice
+    as much or more (measured 0.0071; that plain filter 0.0135)."""
     from mimo_cmp.controllers.mpc.estimation import ExtendedKalmanFilter
     from mimo_cmp.controllers.mpc.nmpc import filter_noise
 
@@ -281,8 +281,8 @@ def test_vented_chamber_stays_vented(rti, default_plant):
 def test_default_filter_is_quiet_at_rest_and_the_plain_one_is_not(dh, default_plant):
     """At rest (every chamber held at 1.5 psi for 2 s) the default filter's adaptation keeps the disturbance
     variance at its quiet level, and the sensor's noise moves the commands less than half as much as with the
-    plain filter (``kf_adapt=None``; measured command std over the last 1.5 s 0.011-0.013 V against
-    0.041-0.050 V); the true pressures wander less (0.0005-0.0007 psi std against 0.0011-0.0014)."""
+    plain filter (``kf_adapt=None``; measured command std over the last 1.5 s 0.011-0.016 V against
+    0.035-0.045 V); the true pressures wander less (0.0006-0.0011 psi std against 0.0011-0.0015)."""
     sc = Scenario.step_psi(before_psi=[1.5] * 4, after_psi=[1.5] * 4, duration=2.0, seed=2)
     adaptive = make("nmpc_rti", dh)
     plain = make("nmpc_rti", dh, kf_adapt=None)
@@ -303,8 +303,8 @@ def test_adaptation_table_over_seeds_reads_its_own_rows(default_plant):
     """``estimator_adaptation_table`` (``mimo-cmp run mpc_benchmark --adaptation-only``): per seed, the variants'
     coupling over the paper's PI's and event IAE over the better reference's are the rows' own ratios; the summary
     counts the steps above the PI's; on seed 0 the default filter's worst coupling ratio is below the plain
-    filter's (measured 1.03 against 1.19) and its event IAEs within 1.5x the better reference's (measured 0.65,
-    1.17, 1.25). Bad seeds or no variants are refused."""
+    filter's (measured 1.00 against 1.19) and its event IAEs within 1.5x the better reference's (measured 0.73,
+    1.28, 1.29). Bad seeds or no variants are refused."""
     from mimo_cmp.evaluation.mpc_speed import adaptation_summary, estimator_adaptation_table
 
     df = estimator_adaptation_table(default_plant, seeds=(0,))
@@ -661,7 +661,7 @@ def test_move_blocking_table_sets_the_blocks_beside_a_command_per_sample(default
     """``move_blocking_table`` (``mimo-cmp run mpc_benchmark --rti-only``, table ``rti_blocking``): on the suite's
     chamber-4 step and leak, the default blocks (28 QP commands) respond no later than a command per sample (80) and
     within one sample of it or faster (measured 0.11 against 0.15 s with the default filter; equal with the plain
-    one), the coupling and the event IAE within 10 % (measured: 1.00 and 0.95), no wall excess; a fault or unknown
+    one), the coupling and the event IAE within 10 % (measured: 1.00 and 1.05), no wall excess; a fault or unknown
     scenario is refused."""
     from mimo_cmp.evaluation.mpc_speed import move_blocking_table
 

@@ -185,8 +185,9 @@ RTI_KF_ADAPT = DisturbanceAdaptation(quiet_ratio=0.02)
 #: pressures (``docs/mpc.md``: the grid it was chosen on)
 RTI_KF_Q_P = 2e-3
 #: the default move blocks at the registered horizon (20 samples; :func:`default_move_blocks`): 7 blocks, 28 commands
-#: in the QP instead of 80. On the comparison's suite every response time is the one without blocking, the coupling
-#: peaks and disturbance IAEs within a few per cent (``docs/mpc.md``, table ``rti_blocking``); with the compiled
+#: in the QP instead of 80. On the comparison's suite every response time is the one without blocking or shorter
+#: (chamber 4: 0.11 against 0.15 s with the adaptive filter), the coupling peaks and disturbance IAEs within a few per
+#: cent (``docs/mpc.md``, table ``rti_blocking``); with the compiled
 #: kernels (:mod:`~mimo_cmp.controllers.mpc.kernels`) that it makes worthwhile, the step costs half as much
 RTI_MOVE_BLOCKS = (1, 1, 1, 2, 3, 5, 7)
 #: DAQP's constraint-state bits (warm start): active, and active at the lower bound
