@@ -329,7 +329,9 @@ class RTINMPC(LoopedController):
         Hold the disturbance estimate of every zone whose set pressure is 0 (vented) for as long as it is
         (default True): at the vent the chamber sits at atmospheric pressure whatever its valve's offset, so
         the readings say nothing about it, and a filter that follows their noise opens the valve (a
-        disturbance estimate's windup at the physical limit).
+        disturbance estimate's windup at the physical limit). Its variance grows meanwhile, as an unobserved
+        random walk's does (measured over a 30 s vent: 12-15 V^2; the response out of it the same as with the
+        variance frozen; ``docs/mpc.md``).
     delay : int, samples
         Computation delay to compensate: the command computed at sample ``k`` reaches the valves at
         ``k + delay`` (a head that applies each command at the next sample tick: 1; the simulator's
