@@ -302,10 +302,11 @@ def test_adaptation_settings_are_checked(lin):
     for kw, match in (({"quiet_ratio": 0.0}, "quiet_ratio"), ({"quiet_ratio": float("nan")}, "quiet_ratio"),
                       ({"quiet_ratio": 1.5}, "quiet_ratio"),
                       ({"n_avg": 0.5}, "n_avg"), ({"n_release": float("inf")}, "n_release"),
-                      ({"score_low": -1.0}, "score_low"), ({"score_low": 9.0, "score_high": 9.0}, "score_high"),
-                      ({"n_avg": "4"}, "n_avg")):
-        with pytest.raises(ValueError if "n_avg" not in kw or kw["n_avg"] != "4" else TypeError, match=match):
+                      ({"score_low": -1.0}, "score_low"), ({"score_low": 9.0, "score_high": 9.0}, "score_high")):
+        with pytest.raises(ValueError, match=match):
             DisturbanceAdaptation(**kw)
+    with pytest.raises(TypeError, match="n_avg"):
+        DisturbanceAdaptation(n_avg="4")
     pm = PredictionModel.linear(lin, dt=0.01, disturbance="output")
     with pytest.raises(TypeError, match="DisturbanceAdaptation"):
         ExtendedKalmanFilter(pm, q_x=1e-4, q_d=1e-2, r=1e-4, adapt={"q_quiet": 1e-3})

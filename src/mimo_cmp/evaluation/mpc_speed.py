@@ -413,10 +413,7 @@ def estimator_tradeoff_table(truth, *, horizon=20, seed=0, kf_q_p=ESTIMATOR_KF_Q
     rows = []
 
     def add(name, q, qd, e, r):
-        rows.append({"controller": name, "kf_q_p": q, "kf_q_d": qd, "scenario": e.name, "group": e.group,
-                     "coupling_peak_psi": r["coupling_peak_psi"] if e.group == "single" else np.nan,
-                     "response_time_s": r["response_time_s"] if e.group == "single" else np.nan,
-                     "event_iae_psi_s": r["event_iae_psi_s"] if e.group == "disturbance" else np.nan})
+        rows.append({"controller": name, "kf_q_p": q, "kf_q_d": qd, **_filter_metrics(e, r)})
 
     for q, qd in zip(kf_q_p, kf_q_d):
         rti = RTINMPC(head=design, horizon=horizon, kf_q_p=q, kf_q_d=qd, kf_adapt=kf_adapt).design()
@@ -427,13 +424,29 @@ def estimator_tradeoff_table(truth, *, horizon=20, seed=0, kf_q_p=ESTIMATOR_KF_Q
         by_name, _, _ = controller_rows(name, make(name, design), entries, design, truth)
         for e in entries:
             add(name, np.nan, np.nan, e, by_name[e.name])
-    df = pd.DataFrame(rows)
-    pi = df[df.controller == "pi_paper_t2"].set_index("scenario")["coupling_peak_psi"]
-    best = df[df.controller.isin(ESTIMATOR_REFERENCES)].groupby("scenario")["event_iae_psi_s"].min()
-    df["coupling_over_pi"] = [r.coupling_peak_psi / pi[r.scenario] if r.group == "single" else np.nan
-                              for r in df.itertuples()]
-    df["iae_over_best_reference"] = [r.event_iae_psi_s / best[r.scenario] if r.group == "disturbance" else np.nan
-                                     for r in df.itertuples()]
+    return _with_reference_ratios(pd.DataFrame(rows), ["scenario"])
+
+
+def _filter_metrics(entry, row):
+    """The filter tables' columns of one run: scenario, group, and the coupling peak (psi) and response time (s)
+    of a single-chamber step or the event IAE (psi s) of a disturbance (NaN where they do not apply)."""
+    step, event = entry.group == "single", entry.group == "disturbance"
+    return {"scenario": entry.name, "group": entry.group,
+            "coupling_peak_psi": row["coupling_peak_psi"] if step else np.nan,
+            "response_time_s": row["response_time_s"] if step else np.nan,
+            "event_iae_psi_s": row["event_iae_psi_s"] if event else np.nan}
+
+
+def _with_reference_ratios(df, keys):
+    """``df`` with ``coupling_over_pi`` (over the paper's PI's coupling peak with the same ``keys``) and
+    ``iae_over_best_reference`` (over the smallest event IAE of :data:`ESTIMATOR_REFERENCES` with the same ``keys``)."""
+    ref = df[df.controller.isin(ESTIMATOR_REFERENCES)]
+    pi = ref[ref.controller == "pi_paper_t2"].set_index(keys)["coupling_peak_psi"]
+    best = ref.groupby(keys)["event_iae_psi_s"].min()
+    at = list(zip(*(df[k] for k in keys))) if len(keys) > 1 else list(df[keys[0]])
+    df["coupling_over_pi"] = np.where(df.group == "single", df.coupling_peak_psi / pi.reindex(at).to_numpy(), np.nan)
+    df["iae_over_best_reference"] = np.where(df.group == "disturbance",
+                                             df.event_iae_psi_s / best.reindex(at).to_numpy(), np.nan)
     return df
 
 
@@ -494,21 +507,9 @@ def estimator_adaptation_table(truth, *, horizon=20, seeds=ADAPTATION_SEEDS, var
         runs += [("", name, make(name, design)) for name in ESTIMATOR_REFERENCES]
         for label, name, ctrl in runs:
             by_name, _, _ = controller_rows(name, ctrl, entries, design, truth)
-            for e in entries:
-                r = by_name[e.name]
-                rows.append({"seed": seed, "controller": name, "variant": label, "scenario": e.name, "group": e.group,
-                             "coupling_peak_psi": r["coupling_peak_psi"] if e.group == "single" else np.nan,
-                             "response_time_s": r["response_time_s"] if e.group == "single" else np.nan,
-                             "event_iae_psi_s": r["event_iae_psi_s"] if e.group == "disturbance" else np.nan})
-    df = pd.DataFrame(rows)
-    ref = df[df.controller.isin(ESTIMATOR_REFERENCES)]
-    pi = ref[ref.controller == "pi_paper_t2"].set_index(["seed", "scenario"])["coupling_peak_psi"]
-    best = ref.groupby(["seed", "scenario"])["event_iae_psi_s"].min()
-    keys = list(zip(df.seed, df.scenario))
-    df["coupling_over_pi"] = np.where(df.group == "single", df.coupling_peak_psi / pi.reindex(keys).to_numpy(), np.nan)
-    df["iae_over_best_reference"] = np.where(df.group == "disturbance",
-                                             df.event_iae_psi_s / best.reindex(keys).to_numpy(), np.nan)
-    return df
+            rows += [{"seed": seed, "controller": name, "variant": label, **_filter_metrics(e, by_name[e.name])}
+                     for e in entries]
+    return _with_reference_ratios(pd.DataFrame(rows), ["seed", "scenario"])
 
 
 def adaptation_summary(df):

@@ -34,7 +34,8 @@ Extended Kalman filter
 ----------------------
 :class:`ExtendedKalmanFilter` estimates the augmented state ``z = [x; d]`` from the
 measured pressures, with process noise ``Q = diag(q_x I, q_d I)`` per sample and
-measurement noise ``R = r I``. It is split the way a real-time loop needs it:
+measurement noise ``R = r I`` (with a :class:`DisturbanceAdaptation`, ``q_d`` per zone scheduled on the
+innovations between a quiet level and ``q_d``). It is split the way a real-time loop needs it:
 
 * :meth:`~ExtendedKalmanFilter.correct` (when a measurement arrives):
   ``z = z^- + L (y - C z^-)`` with the gain ``L`` computed beforehand -- one
@@ -296,7 +297,7 @@ class FilterStep:
         ``Q`` (diagonal, nz x nz) and measurement noise ``R`` (4 x 4), with its own buffers (fresh arrays are
         returned: the filter keeps them). ``q`` (nz,), when given, replaces ``diag(Q)`` from this call on (an
         adaptive filter's process noise)."""
-        nx, nz = self.nx, self.nz
+        nz = self.nz
         q, R = np.ascontiguousarray(np.diag(Q), dtype=float), np.asarray(R, dtype=float)
         if self.mode == "compiled":
             from mimo_cmp.codegen import RawCall
@@ -653,6 +654,13 @@ class DisturbanceAdaptation:
             raise validation.InputValueError(f"score_high must exceed score_low, got score_low={self.score_low!r}, "
                                              f"score_high={self.score_high!r}")
 
+    @staticmethod
+    def check(name, value):
+        """``value`` if it is a :class:`DisturbanceAdaptation` or None, else ``TypeError`` naming ``name``."""
+        if value is not None and not isinstance(value, DisturbanceAdaptation):
+            raise TypeError(f"{name} must be a DisturbanceAdaptation or None, got {type(value).__name__}")
+        return value
+
     def to_dict(self) -> dict:
         """The fields (for manifests)."""
         return dataclasses.asdict(self)
@@ -706,16 +714,12 @@ class ExtendedKalmanFilter:
         qx = validation.per_element("q_x", q_x, nx, lo=0.0)
         qd = validation.per_element("q_d", q_d, N_U, lo=0.0, lo_open=True)
         self.r = validation.positive("r", r, unit="kPa^2")
-        if adapt is not None and not isinstance(adapt, DisturbanceAdaptation):
-            raise TypeError(f"adapt must be a DisturbanceAdaptation or None, got {type(adapt).__name__}")
-        self.adapt = adapt
-        self._qd_event = qd
+        self.adapt = DisturbanceAdaptation.check("adapt", adapt)
         if adapt is not None:
             quiet = qd * adapt.quiet_ratio
             self._log_qd = np.log(quiet), -np.log(adapt.quiet_ratio)  # log of the quiet level; up to the event's
             qd = quiet  # at rest to start
-        self.score = None
-        self._e_avg = None
+        self.score = self._e_avg = self._w = None  # the adaptation's state (start() sets it)
         self.Q = np.diag(np.concatenate([qx, qd]))
         self._q = np.diag(self.Q).copy()
         self.q_d_now = self._q[nx:]

@@ -364,9 +364,7 @@ class RTINMPC(LoopedController):
                  u_max=10.0, **settings):
         super().__init__(dt=dt, u_min=u_min, u_max=u_max)
         self.delay = validation.nonnegative_int("delay", delay)
-        if kf_adapt is not None and not isinstance(kf_adapt, DisturbanceAdaptation):
-            raise TypeError(f"kf_adapt must be a DisturbanceAdaptation or None, got {type(kf_adapt).__name__}")
-        self.kf_adapt = kf_adapt
+        self.kf_adapt = DisturbanceAdaptation.check("kf_adapt", kf_adapt)
         self.disturbance_hold = validation.nonnegative("disturbance_hold", disturbance_hold, unit="s")
         self.disturbance_release = validation.nonnegative("disturbance_release", disturbance_release, unit="s")
         self.hold_scope = validation.choice("hold_scope", hold_scope, HOLD_SCOPES)
