@@ -36,8 +36,11 @@ from __future__ import annotations
 
 from mimo_cmp.controllers.mpc import MPC
 from mimo_cmp.evaluation.mpc_speed import (
+    ADAPTATION_SEEDS,
+    ADAPTATION_VARIANTS,
     BACKENDS,
     DP_MAX_KPA,
+    ESTIMATOR_REFERENCES,
     HORIZONS,
     agreement_table,
     disturbance_model_table,
@@ -80,8 +83,15 @@ def add_arguments(parser):
 
 def _adaptation(ctx, args, plant):
     """The real-time NMPC's filter with and without its adaptation over the noise seeds (about 3 minutes)."""
+    from mimo_cmp.controllers.mpc.rti import RTINMPC
+
     N = getattr(args, "rti_horizon", 20)
-    df = estimator_adaptation_table(plant, horizon=N)
+    df = estimator_adaptation_table(plant, horizon=N, seeds=ADAPTATION_SEEDS, variants=ADAPTATION_VARIANTS)
+    ctx.record(rti_adaptation={"seeds": list(ADAPTATION_SEEDS), "variants": ADAPTATION_VARIANTS,
+                               "design_head": "mimo_cmp.registry.design_head(plant)",
+                               "registered": {k: v for k, v in RTINMPC(horizon=N).hyperparameters().items()
+                                              if k != "head"},
+                               "references": list(ESTIMATOR_REFERENCES)})
     ctx.write_table("rti_adaptation", df,
                     title=f"The real-time NMPC (N = {N}) with and without its filter's adaptation, the paper's PI and "
                           "LQI, over noise seeds: coupling peak (psi) on the single-chamber steps, event IAE (psi s) "
