@@ -146,11 +146,19 @@ def test_compiled_step_refuses_arrays_of_another_layout(default_plant, lin_model
     stepper = kernels.linear_stepper()
     assert stepper is not None
     ws, Rinv = m.backend.c_workspace, m.backend._Rinv
+    iy, ir = c._v_slices[0].start, c._v_slices[2].start
     with pytest.raises(ValueError, match="sizes"):
-        stepper.bind(c._W, m.v, m.buf, c._i_margin, c._i_vec + 1, Rinv, ws, m.raw)  # DAQP reads other rows
+        stepper.bind(c._W, m.v, m.buf, c._i_margin, c._i_vec + 1, Rinv, ws, m.raw, iy, ir)  # DAQP reads other rows
+    with pytest.raises(ValueError, match="sizes"):
+        stepper.bind(c._W, m.v, m.buf, c._i_margin, c._i_vec, Rinv, ws, m.raw, iy, m.v.size - 3)  # r off the end
     with pytest.raises(ValueError, match="layout"):
-        stepper.bind(np.asfortranarray(c._W), m.v, m.buf, c._i_margin, c._i_vec, Rinv, ws, m.raw)
-    assert stepper.bind(c._W, m.v, m.buf, c._i_margin, c._i_vec, Rinv, ws, m.raw) is not None
+        stepper.bind(np.asfortranarray(c._W), m.v, m.buf, c._i_margin, c._i_vec, Rinv, ws, m.raw, iy, ir)
+    call = stepper.bind(c._W, m.v, m.buf, c._i_margin, c._i_vec, Rinv, ws, m.raw, iy, ir)
+    # a NaN in the reading: code 4, nothing computed (the product's output untouched)
+    before = m.buf.copy()
+    m.v[iy + 2] = np.nan
+    assert call() == 4
+    np.testing.assert_array_equal(m.buf, before)
 
 
 def test_interface_says_what_the_setup_chose(lin_model):

@@ -323,6 +323,60 @@ def test_fast_and_general_step_give_the_same_commands(default_plant, lin_model):
     np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-9)
 
 
+@pytest.mark.parametrize("backend,shape", [("daqp", (4,)), ("daqp", (1, 4)), ("osqp", (4,))])
+def test_one_run_path_is_the_general_path_bit_for_bit(backend, shape, default_plant, lin_model):
+    """MPC.step's one-run path (a held reference, from the second step on; with DAQP the compiled step alone and the
+    step's record assembled when read) against the general loop on the same readings (given as lists, which only
+    the general path takes): the same commands, records (but the solve's wall time) and counters, bit for bit, over
+    a transient with active limits. A NaN reading on the short path is refused as the general path refuses it, and
+    changes nothing; reset() and a preview take the general path again."""
+    from mimo_cmp.controllers.mpc import controller as mc
+
+    sc = bench.speed_scenario(1.0, seed=0)
+
+    def make():
+        return MPC(backend=backend, dp_max=bench.DP_MAX_KPA).design(lin_model)
+
+    run = simulate(default_plant, make(), sc)
+    ys, rs = run.y.reshape((-1, *shape)), run.r.reshape((-1, *shape))
+    fast, general = make(), make()
+    fields = ("saturated", "status", "fallback", "iterations", "flags", "statuses", "fallbacks", "slack",
+              "reference_clipped")
+    short = 0
+    for k in range(len(ys)):
+        if k == 50:  # a NaN on the short path: refused, nothing changed
+            bad = ys[k].copy()
+            bad.flat[1] = np.nan
+            with pytest.raises(ValueError, match="NaN or inf"):
+                fast.step(bad, rs[k].copy())
+        uf = fast.step(ys[k].copy(), rs[k].copy())
+        short += fast._info_src is not None  # (set by the short path, until the record is read)
+        ug = general.step(ys[k].tolist(), rs[k].tolist())
+        assert uf.shape == ug.shape == shape
+        np.testing.assert_array_equal(uf, ug)
+        fi, gi = fast.info, general.info
+        for name in fields:
+            a, b = getattr(fi, name), getattr(gi, name)
+            if isinstance(b, np.ndarray):
+                assert a.shape == b.shape and a.dtype == b.dtype, name
+                np.testing.assert_array_equal(a, b, err_msg=name)
+            else:
+                assert a == b, name
+    assert fast.counters == general.counters and sum(fast.counters.values()) == len(ys)
+    assert short == len(ys) - 1  # every step but the first took the short path
+    if backend == "daqp":
+        assert fast._members[0].kern is not None and fast.counters == {"ok": len(ys)}
+    fast.reset()
+    assert fast._solo is None and fast._info_src is None and fast.info is None
+    fast.step(ys[0].copy(), rs[0].copy())
+    assert fast._solo is not None
+    fast.set_preview(sc)
+    assert fast._solo is None
+    fast.step(ys[1].copy(), rs[1].copy())
+    assert fast._solo is None and fast._info_src is None  # a preview: the general path
+    assert mc.MPC.info.fget(fast) is fast._info
+
+
 @pytest.mark.parametrize("form_name", ["condensed", "sparse"])
 def test_shift_indices_move_the_plan_one_sample(form_name, lin_model):
     """Shifted solution: commands one stage earlier (last repeated), slacks kept; the shifted

@@ -421,6 +421,20 @@ class LoopedController(Controller):
         y0 = y0[b] if y0.ndim == 2 else y0
         return y0, u0
 
+    def _one_run_info(self, o, single):
+        """The :class:`LoopedStepInfo` of a one-run step whose member record is ``o`` (:class:`MemberStep`; ``single``:
+        the step was given ``(4,)`` arrays, else ``(1, 4)``), built without the frozen dataclass's per-field
+        ``__setattr__`` (as :func:`_looped_info`)."""
+        u = o.u
+        sat = o.saturated if o.saturated is not None else (u <= self.u_min + 1e-9) | (u >= self.u_max - 1e-9)
+        info = object.__new__(LoopedStepInfo)
+        info.__dict__.update(saturated=sat if single else sat[None, :], status=o.status,
+                             fallback=bool(o.fallback), iterations=o.iterations, solve_time=o.solve_time,
+                             flags=None, statuses=(o.status,), fallbacks=_ONE_TRUE if o.fallback else _ONE_FALSE,
+                             slack=np.array([o.slack], dtype=float),
+                             reference_clipped=_ONE_TRUE if o.clipped else _ONE_FALSE)
+        return info
+
     def reset(self, *, y0=None, u0=None):
         """Back to the initial state; bumpless at pressures ``y0`` (kPa) held by ``u0`` (V)."""
         if not self._designed():
@@ -447,14 +461,7 @@ class LoopedController(Controller):
             o = self._step_member(self._members[0], y if single else y[0], r if single else r[0])
             self._k += 1
             u = o.u
-            sat = o.saturated if o.saturated is not None else (u <= self.u_min + 1e-9) | (u >= self.u_max - 1e-9)
-            info = object.__new__(LoopedStepInfo)  # see _looped_info
-            info.__dict__.update(saturated=sat if single else sat[None, :], status=o.status,
-                                 fallback=bool(o.fallback), iterations=o.iterations, solve_time=o.solve_time,
-                                 flags=None, statuses=(o.status,), fallbacks=_ONE_TRUE if o.fallback else _ONE_FALSE,
-                                 slack=np.array([o.slack], dtype=float),
-                                 reference_clipped=_ONE_TRUE if o.clipped else _ONE_FALSE)
-            self._info = info
+            self._info = self._one_run_info(o, single)
             return u.copy() if single else u[None, :].copy()
         Y, R = y, r
         U = np.empty((B, 4))

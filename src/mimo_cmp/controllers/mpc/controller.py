@@ -60,6 +60,11 @@ DRIVER_SETTINGS = frozenset({"p_max", "dp_max"})
 # microseconds each on a 30-microsecond step)
 _MIN, _MAX, _SUM = np.minimum.reduce, np.maximum.reduce, np.add.reduce
 
+#: the one-run path's type checks (:meth:`MPC.step`): a NumPy float array, nothing else
+_NDARRAY, _F8 = np.ndarray, np.dtype(float)
+#: :attr:`MPC.info`'s mark of a step done by the compiled step alone (its record is read from the call's outputs)
+_COMPILED = object()
+
 #: a returned plan that violates a hard limit by more than this is rejected as garbage, V;
 #: smaller violations (first-order solvers meet constraints only to their tolerance) are
 #: removed by projecting the applied command onto the limits
@@ -220,6 +225,8 @@ class MPC(LoopedController):
         self.form = None
         self._preview = None
         self.counters = Counter()
+        self._solo = None  # the one-run path's member (MPC.step), None: the general path
+        self._info_src = None  # what MPC.info builds the last step's record from, None: it is built
 
     # --- design ------------------------------------------------------------------
     def design(self, model=None):
@@ -362,6 +369,7 @@ class MPC(LoopedController):
             ``setpoints`` ``(m, 4)`` kPa. ``None`` removes the preview (``r``
             held over the horizon). Time 0 is the sample after ``reset``.
         """
+        self._solo = None  # (the one-run path is for a held reference only)
         if recipe is None:
             self._preview = None
         elif hasattr(recipe, "times") and hasattr(recipe, "setpoints"):
@@ -413,8 +421,90 @@ class MPC(LoopedController):
 
     def reset(self, *, y0=None, u0=None):
         """Back to the initial state; bumpless at pressures ``y0`` (kPa) held by ``u0`` (V)."""
+        self._solo = self._info_src = None
         super().reset(y0=y0, u0=u0)
         self.counters = Counter()
+
+    def _restart(self):
+        self._solo = self._info_src = None
+        super()._restart()
+
+    # --- the one-run step ----------------------------------------------------------
+    def step(self, y, r):
+        """One sample: ``y``, ``r`` (kPa, ``(4,)`` or ``(B, 4)``) -> ``u`` (V, the shape of ``y``).
+
+        The contract's step (:meth:`~mimo_cmp.controllers.base.LoopedController.step`). One run on a held reference
+        (no preview: the drivers' case) takes a short path from its second step on: the same checks (float arrays
+        of the first step's shape, finite), the same member step, without the general loop's batch handling; and
+        the step's record (:attr:`info`) is assembled when it is read, after the command is out, not before it.
+        With DAQP's compiled step (:func:`~mimo_cmp.controllers.mpc.kernels.linear_stepper`) the whole sample is
+        then one C call and a handful of Python statements. Commands, records and counters are the general path's,
+        bit for bit (tests/test_mpc.py); anything else (another shape or type, a NaN, a failed solve) goes the
+        general way, which says what is wrong.
+        """
+        m = self._solo
+        if (m is not None and type(y) is _NDARRAY and type(r) is _NDARRAY and y.shape == self._solo_shape
+                and r.shape == y.shape and y.dtype is _F8 and r.dtype is _F8):
+            v = m.v
+            v[self._solo_iy] = y  # ((1, 4) into the (4,) slot: the one row)
+            v[self._solo_ir] = r
+            kern = m.kern
+            rc = None
+            if kern is not None:
+                rc = kern()
+                if rc == 0:
+                    aux = self._solo_aux
+                    if math.isfinite(aux[5]) and (self._exact or aux[10] <= _CHECK_TOL):  # as _step_member's
+                        m.keep(self._solo_z.copy())
+                        m.plan_age = 0
+                        self.counters["ok"] += 1
+                        self._k += 1
+                        self._info_src = _COMPILED
+                        return self._solo_u.copy()
+                elif rc == 4:  # a NaN or an infinity: the general path's checks say which
+                    m = None
+            elif not math.isfinite(self._solo_vy @ self._solo_vr):  # (as _check_io: then its exact checks)
+                m = None
+            if m is not None:
+                o = self._step_member(m, self._solo_vy, self._solo_vr, rc)
+                self._k += 1
+                self._info_src = o
+                return o.u.copy() if self._solo_single else o.u[None, :].copy()
+        self._info_src = None
+        u = super().step(y, r)
+        if self._solo is None:
+            self._arm(y)
+        return u
+
+    def _arm(self, y):
+        """Set the one-run path up after a general step on ``y`` (one member, no preview, this class's member step)."""
+        shape = np.shape(y)
+        if (len(self._members) != 1 or self._preview is not None or shape not in ((N_U,), (1, N_U))
+                or type(self)._step_member is not MPC._step_member):
+            return
+        m = self._members[0]
+        iy, _, ir, _ = self._v_slices
+        self._solo_iy, self._solo_ir = iy, ir
+        self._solo_vy, self._solo_vr = m.v[iy], m.v[ir]
+        self._solo_shape, self._solo_single = shape, len(shape) == 1
+        if m.raw is not None:
+            aux = m.raw.outputs[1]
+            self._solo_aux, self._solo_z = aux, m.raw.inputs[0]
+            self._solo_u = aux[:N_U] if self._solo_single else aux[:N_U].reshape(1, N_U)
+        self._solo = m
+
+    @property
+    def info(self):
+        """Record of the last step (:class:`~mimo_cmp.controllers.base.LoopedStepInfo`; ``None`` before the first)."""
+        src = self._info_src
+        if src is not None:
+            self._info_src = None
+            if src is _COMPILED:  # the compiled step's outputs, read as _step_member reads them
+                aux, out = self._solo_aux, self._solo.kern.out
+                src = MemberStep(aux[:N_U], "ok", False, int(out[1]), float(out[0]), float(aux[4]), False,
+                                 aux[6:6 + N_U] > 0.5)
+            self._info = self._one_run_info(src, self._solo_single)
+        return self._info
 
     def _init_member(self, b, y):
         f = self.form
@@ -484,7 +574,9 @@ class MPC(LoopedController):
         us = self._us_r + self._Tu_d @ d
         return bool(us.min() >= self.u_min - 1e-9 and us.max() <= self.u_max + 1e-9)
 
-    def _step_member(self, m, y, r):
+    def _step_member(self, m, y, r, rc=None):
+        """One step of member ``m`` (``rc``: the code of the compiled step if :meth:`step`'s one-run path has already
+        called it on this ``y``, ``r``; ``None``: not called yet)."""
         f = self.form
         na = self._na
         iy, iu, ir, _ = self._v_slices
@@ -493,7 +585,10 @@ class MPC(LoopedController):
         v[ir] = r
         be = m.backend
         kern = m.kern
-        rc = kern() if kern is not None and self._preview is None else -1
+        if rc is None:
+            rc = kern() if kern is not None and self._preview is None else -1
+        if rc == 4:  # (the contract's checks come first: only a caller that skipped them gets here)
+            raise ValueError("measurement y or reference r contains NaN or inf")
         if rc < 0:
             # 1. measurement update, the held target's margins and the held QP vectors: one product
             np.dot(self._W, v, out=buf)
@@ -601,7 +696,9 @@ class MPC(LoopedController):
         ws = getattr(m.backend, "c_workspace", None)
         if ws is None or m.raw is None or self._stepper is None:
             return None
-        return self._stepper.bind(self._W, m.v, m.buf, self._i_margin, self._i_vec, m.backend._Rinv, ws, m.raw)
+        iy, _, ir, _ = self._v_slices
+        return self._stepper.bind(self._W, m.v, m.buf, self._i_margin, self._i_vec, m.backend._Rinv, ws, m.raw,
+                                  iy.start, ir.start)
 
     def _held_fast_ok(self, r, buf):
         """:meth:`_held_target_ok` from the margins the step's product computed (one ``min``)."""

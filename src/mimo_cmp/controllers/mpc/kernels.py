@@ -48,6 +48,7 @@ __all__ = ["CONDENSE_C", "PREPARE_ARRAYS", "condenser", "condense_numpy", "finis
 #: though only copies are done here; the products are BLAS's).
 CONDENSE_C = r"""
 #define _POSIX_C_SOURCE 199309L
+#include <math.h>
 #include <string.h>
 #include <time.h>
 
@@ -367,10 +368,11 @@ typedef int (*casadi_fn_t)(const double **, double **, long long *, double *, in
    product buf = W v, the held target's margins, DAQP on the bounds in buf (new bounds: DAQP_UPDATE_d = 8, and a
    solve warm-started from the last active set), z = Rinv w - H^-1 g, and the compiled tail on z.
    d = [rows and columns of W (C order), the margins' rows [d2, d3), the first row of bu' (then bl', then H^-1 g),
-   the rows of bu', n]; p = [W, v, buf, Rinv, z, DAQP's workspace, its problem, its result, daqp_update_ldp,
-   daqp_solve, dgemv, the tail, its arg, res, iw and w arrays]; out = [seconds from the update to z, iterations,
-   DAQP's exit flag]. Returns 0 (z and the tail done), 1 (a margin below -1e-9 or NaN: only the product done),
-   2 (DAQP failed: out[2]) or 3 (the tail returned an error). */
+   the rows of bu', n, the first entries of the reading y and the set pressure r in v (4 each)]; p = [W, v, buf, Rinv,
+   z, DAQP's workspace, its problem, its result, daqp_update_ldp, daqp_solve, dgemv, the tail, its arg, res, iw and
+   w arrays]; out = [seconds from the update to z, iterations, DAQP's exit flag]. Returns 0 (z and the tail done),
+   1 (a margin below -1e-9 or NaN: only the product done), 2 (DAQP failed: out[2]), 3 (the tail returned an error)
+   or 4 (a NaN or an infinity in y or r: nothing done). */
 int mimo_lmpc_step(const int *d, void *const *p, double *out)
 {
     const dgemv_t gemv = (dgemv_t) p[10];
@@ -378,6 +380,10 @@ int mimo_lmpc_step(const int *d, void *const *p, double *out)
     int one = 1, nr = d[0], nc = d[1], n = d[6];
     double d1 = 1.0, d0 = 0.0;
     double *buf = (double *) p[2];
+    const double *v = (const double *) p[1];
+    for (int i = 0; i < 4; ++i)
+        if (!isfinite(v[d[7] + i]) || !isfinite(v[d[8] + i]))
+            return 4;
     gemv(&tr, &nc, &nr, &d1, (double *) p[0], &nc, (double *) p[1], &one, &d0, buf, &one);
     for (int i = d[2]; i < d[3]; ++i)
         if (!(buf[i] >= -1e-9))
@@ -621,10 +627,11 @@ class _LinearStepper:
         self._fn, self.source = fn, source
         self._gemv = blas_pointer("dgemv")
 
-    def bind(self, W, v, buf, margins, i_vec, Rinv, workspace, raw):
+    def bind(self, W, v, buf, margins, i_vec, Rinv, workspace, raw, iy, ir):
         """A call without arguments on one member's arrays, returning the C function's code (0: done, the tail's
         outputs in ``raw.outputs``; 1: a margin failed, only ``buf = W v`` done; 2: DAQP failed; 3: the tail
-        failed), with ``[seconds, iterations, exit flag]`` in ``call.out``.
+        failed; 4: a NaN or an infinity in ``v[iy:iy + 4]`` or ``v[ir:ir + 4]``, nothing done), with ``[seconds,
+        iterations, exit flag]`` in ``call.out``.
 
         Parameters
         ----------
@@ -641,6 +648,9 @@ class _LinearStepper:
             DAQP set up on the least-distance problem, reading its bounds from ``buf`` (:meth:`LDPWorkspace.point`).
         raw : mimo_cmp.codegen.RawCall
             The compiled tail; ``z`` is written into its first input, ``buf`` must be its second.
+        iy, ir : int
+            First entries of the reading ``y`` (kPa, 4) and of the set pressure ``r`` (kPa, 4) in ``v``: checked
+            finite before anything is done.
 
         Raises
         ------
@@ -656,11 +666,11 @@ class _LinearStepper:
                 raise ValueError("an array does not have the layout of the linear MPC's compiled step")
         if not (v.shape == (nc,) and buf.shape == (nr,) and Rinv.shape == (n, n) and z.shape == (n,)
                 and raw.inputs[1] is buf and workspace.w.shape == (n,) and i_vec + 2 * nb + n <= nr
-                and 0 <= margins.start <= margins.stop <= nr
+                and 0 <= margins.start <= margins.stop <= nr and 0 <= iy <= nc - 4 and 0 <= ir <= nc - 4
                 and workspace.qp.bupper == buf[i_vec:].ctypes.data
                 and workspace.qp.blower == buf[i_vec + nb:].ctypes.data):
             raise ValueError("the arrays do not have the sizes of the linear MPC's compiled step")
-        dims = np.array([nr, nc, margins.start, margins.stop, i_vec, nb, n], dtype=np.intc)
+        dims = np.array([nr, nc, margins.start, margins.stop, i_vec, nb, n, iy, ir], dtype=np.intc)
         ptrs = (ctypes.c_void_p * 16)(W.ctypes.data, v.ctypes.data, buf.ctypes.data, Rinv.ctypes.data, z.ctypes.data,
                                       *workspace.addresses(), self._gemv, *raw.addresses())
         out = np.zeros(3)
