@@ -437,6 +437,56 @@ def _case(form, name):
     return dict(agreement_cases(form))[name]
 
 
+@pytest.mark.parametrize("compiled", [True, False])
+def test_osqp_candidate_from_the_product_is_the_maps_candidate(compiled, monkeypatch, default_plant, lin_model):
+    """On a held reference the OSQP backend reads the unconstrained candidate from the step's product (the dense
+    map over the QP vectors composed into it) and checks it by compiled code (or NumPy without a compiler). On a
+    closed-loop transient with active limits, step by step: the product's candidate is the map's to 1e-9
+    (relative, rounding), the check's verdict is _WarmStartMaps.feasible's on it, and a feasible candidate's warm
+    start is written exactly as _candidate writes the map's; the product's constant rows hold their values."""
+    from mimo_cmp.controllers.mpc import kernels, osqp_backend as ob
+
+    if not compiled:
+        monkeypatch.setattr(kernels, "osqp_candidate", lambda: None)
+    ctrl = MPC(backend="osqp", dp_max=bench.DP_MAX_KPA).design(lin_model)
+    seen = {True: 0, False: 0}
+    orig = ob.OSQPBackend._candidate
+
+    def check(be, g, lba, uba, cand=None):
+        if cand is None:
+            return orig(be, g, lba, uba)
+        mp = be._maps
+        xf, lam = mp.candidate(g, lba)
+        scale = max(1.0, float(np.abs(np.concatenate([xf, lam])).max()))
+        np.testing.assert_allclose(cand, np.concatenate([xf, lam]), rtol=0, atol=1e-9 * scale)
+        want = mp.feasible(cand[:mp.nF], lba, uba)
+        x0, y0 = be._x.copy(), be._y.copy()
+        got = orig(be, g, lba, uba, cand)
+        assert got == want
+        if got:
+            x_ref, y_ref = be._x.copy(), be._y.copy()
+            x_ref[mp.free], y_ref[be._y_eq_rows] = cand[:mp.nF], cand[mp.nF:]
+            y_ref[be._y_slack_rows] = -g[be._y_slack_g]
+            np.testing.assert_array_equal(be._x, x_ref)
+            np.testing.assert_array_equal(be._y, y_ref)
+        else:  # nothing written
+            np.testing.assert_array_equal(be._x, x0)
+            np.testing.assert_array_equal(be._y, y0)
+        seen[got] += 1
+        return got
+
+    monkeypatch.setattr(ob.OSQPBackend, "_candidate", check)
+    simulate(default_plant, ctrl, bench.speed_scenario(1.0, seed=0))
+    be = ctrl._members[0].backend
+    assert (be._cand_call is not None) == compiled
+    assert seen[True] > 50 and seen[False] > 3, seen  # both verdicts met on the transient
+    m = ctrl._members[0]
+    assert ctrl._W_var is not None and m.consts
+    rows = ctrl._W_const_rows
+    assert rows.size + ctrl._W_var.shape[0] == ctrl._W.shape[0] and rows.size > ctrl._W.shape[0] / 2
+    np.testing.assert_array_equal(m.buf[rows], ctrl._W[rows, -1])  # the constant rows hold their values
+
+
 @pytest.mark.parametrize("form_name", ["condensed", "sparse"])
 def test_osqp_candidate_is_the_optimum_when_feasible_and_confirmed_in_one_iteration(form_name, lin_model):
     """No constraint active ("hold", "small step"): the candidate is DAQP's optimum, OSQP takes it and stops
@@ -577,7 +627,9 @@ def test_fused_step_gives_the_commands_of_the_separate_steps(backend, default_pl
     plain._layout, plain._post = None, None  # no in-place vectors: the vectors of the held map, the NumPy tail
     u_fast, u_plain = _replay(fast, res.y, res.r), _replay(plain, res.y, res.r)
     np.testing.assert_array_equal(u_fast, res.u)  # the replay is the run (determinism)
-    assert np.max(np.abs(u_fast - u_plain)) < 1e-9
+    # OSQP: the fast step's candidate warm start is read from the product (the same map composed into it: equal to
+    # rounding), and ADMM iterates from warm starts a rounding apart end further apart (measured 2.0e-9 V)
+    assert np.max(np.abs(u_fast - u_plain)) < (1e-8 if backend == "osqp" else 1e-9)
     assert fast._members[0].attached is fast._members[0].backend  # the fast path was the one taken
     # every step solved and applied, none fell back: 149 "ok" and 1 "inaccurate" (a usable OSQP status, its
     # solution within the relaxed tolerance, checked and applied like an "ok" one) on the recalibrated head

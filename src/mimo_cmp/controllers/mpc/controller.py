@@ -138,7 +138,8 @@ class _Member:
     last command ``u_prev`` live in it), ``buf`` the output of its product.
     """
 
-    __slots__ = ("v", "buf", "xa", "u_prev", "_z", "_plan", "_op", "plan_age", "backend", "attached", "raw", "kern")
+    __slots__ = ("v", "buf", "xa", "u_prev", "_z", "_plan", "_op", "plan_age", "backend", "attached", "raw", "kern",
+                 "consts")
 
     def __init__(self, u_op_tiled=None, N=0):
         self.v = self.buf = self.xa = self.u_prev = None
@@ -149,6 +150,7 @@ class _Member:
         self.attached = None  # the backend that reads its vectors from ``buf`` (None: none yet)
         self.raw = None  # the compiled tail of the step (mimo_cmp.codegen.RawCall), if any
         self.kern = None  # the compiled step (kernels.linear_stepper, DAQP's C interface), if any
+        self.consts = False  # whether the product's constant rows hold their values (MPC._product)
 
     @property
     def plan(self):
@@ -332,6 +334,16 @@ class MPC(LoopedController):
             Wb[:, i1] += L @ cv + c
             rows.append(Wb)
         self._W = np.ascontiguousarray(np.vstack(rows))
+        # a product with many constant rows (OSQP's vectors: its simple bounds, the missing bounds, the constant parts
+        # of q, l and u; over half of its 2464 rows at N = 20) is made on the other rows only: the constant ones hold
+        # their values (W's last column: the product gives them exactly) from one step to the next
+        self._W_var = None
+        const = ~np.any(self._W[:, :i1] != 0, axis=1)
+        const[na:na + N_U] = False  # (the slot of the applied command: written in the step)
+        if const.mean() > 0.25 and self.backend_name != "daqp":  # (DAQP's compiled step makes the whole product)
+            self._W_var = np.ascontiguousarray(self._W[~const])
+            self._W_var_rows, self._W_const_rows = np.flatnonzero(~const), np.flatnonzero(const)
+            self._W_const = self._W[const, i1].copy()
         self._nv, self._na = nv, na
         self._v_slices = (iy, iu, ir, i1)
         nm = Wm.shape[0]
@@ -591,7 +603,13 @@ class MPC(LoopedController):
             raise ValueError("measurement y or reference r contains NaN or inf")
         if rc < 0:
             # 1. measurement update, the held target's margins and the held QP vectors: one product
-            np.dot(self._W, v, out=buf)
+            if self._W_var is None:
+                np.dot(self._W, v, out=buf)
+            else:  # only the rows that depend on v (the others are constants, written when they may have changed)
+                if not m.consts:
+                    buf[self._W_const_rows] = self._W_const
+                    m.consts = True
+                buf[self._W_var_rows] = np.dot(self._W_var, v)
         xa = buf[:na]
         if rc == 0 or rc == 2 or rc == 3:
             # 1.-3. (and 4.-5. if rc == 0) in one compiled call: the product, the margins, DAQP through its C
@@ -619,6 +637,7 @@ class MPC(LoopedController):
             except Exception as exc:  # noqa: BLE001 - a solver crash must not stop the control loop
                 res = SolveResult(None, "error", 0, 0.0, f"{type(exc).__name__}: {exc}")
         else:
+            m.consts = False  # (a backend's general solve may write its vectors where the product's rows are)
             x0, d = xa[:f.nx], xa[f.nx:]
             u_prev_dev = m.u_prev - f.u_op
             if self._preview is None and getattr(be, "_ready", False) and self._held_target_ok(r, d):

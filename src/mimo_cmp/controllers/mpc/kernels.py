@@ -42,7 +42,8 @@ import functools
 
 import numpy as np
 
-__all__ = ["CONDENSE_C", "PREPARE_ARRAYS", "condenser", "condense_numpy", "finisher", "linear_stepper", "preparer"]
+__all__ = ["CONDENSE_C", "PREPARE_ARRAYS", "condenser", "condense_numpy", "finisher", "linear_stepper",
+           "osqp_candidate", "preparer"]
 
 #: The kernel's C (compiled with :data:`mimo_cmp.codegen.DEFAULT_FLAGS`: no contraction to fused multiply-adds,
 #: though only copies are done here; the products are BLAS's).
@@ -416,6 +417,46 @@ int mimo_lmpc_step(const int *d, void *const *p, double *out)
         return 3;
     return 0;
 }
+
+/* The OSQP backend's unconstrained candidate (osqp_backend._WarmStartMaps), read from the step's product: whether it
+   meets every bound and inequality row (what _WarmStartMaps.feasible checks, the rows' products summed in the order
+   of SciPy's CSR product), and if so the warm start written (z_F and the equality multipliers where OSQP reads
+   them, -g on the slacks' bounds). d = [nF, nE, bounded entries of z_F, inequality rows, slacks]; p = [the candidate
+   (z_F, then the multipliers), g, lba, uba, the bounded entries, their lower and upper bounds, the rows' CSR
+   (indptr, indices, data), the rows' indices in lba and uba, z_F's entries in x, the multipliers' and the slacks'
+   rows in y, the slacks' entries in g, x, y]. Returns 1 (feasible, written) or 0 (not: nothing written). */
+int mimo_osqp_candidate(const int *d, void *const *p)
+{
+    const int nF = d[0], nE = d[1], nfb = d[2], nI = d[3], ns = d[4];
+    const double *xf = (const double *) p[0], *lam = xf + nF, *g = (const double *) p[1];
+    const double *lba = (const double *) p[2], *uba = (const double *) p[3];
+    const int *fb = (const int *) p[4];
+    const double *lo = (const double *) p[5], *hi = (const double *) p[6];
+    const int *ip = (const int *) p[7], *ix = (const int *) p[8];
+    const double *ax = (const double *) p[9];
+    const int *ri = (const int *) p[10], *free_ = (const int *) p[11], *yeq = (const int *) p[12];
+    const int *ysl = (const int *) p[13], *gsl = (const int *) p[14];
+    double *x = (double *) p[15], *y = (double *) p[16];
+    for (int i = 0; i < nfb; ++i) {
+        const double r = xf[fb[i]];
+        if (!(r >= lo[i] && r <= hi[i]))
+            return 0;
+    }
+    for (int i = 0; i < nI; ++i) {
+        double r = 0.0;
+        for (int k = ip[i]; k < ip[i + 1]; ++k)
+            r += ax[k] * xf[ix[k]];
+        if (!(r >= lba[ri[i]] && r <= uba[ri[i]]))
+            return 0;
+    }
+    for (int i = 0; i < nF; ++i)
+        x[free_[i]] = xf[i];
+    for (int i = 0; i < nE; ++i)
+        y[yeq[i]] = lam[i];
+    for (int i = 0; i < ns; ++i)
+        y[ysl[i]] = -g[gsl[i]];
+    return 1;
+}
 """
 
 
@@ -691,6 +732,76 @@ def linear_stepper():
     return _make(3, _LinearStepper)
 
 
+class _OSQPCandidate:
+    """The OSQP backend's candidate check and warm start on the step's product (:class:`~mimo_cmp.controllers.mpc.
+    osqp_backend.OSQPBackend`, ``lq_warm_start``)."""
+
+    def __init__(self, fn, source):
+        self._fn, self.source = fn, source
+
+    def bind(self, cand, g, lba, uba, fb, lo, hi, Ain, rows, free, y_eq, y_slack, g_slack, x, y):
+        """A call without arguments returning 1 (the candidate is feasible: written into ``x`` and ``y``) or 0.
+
+        Parameters
+        ----------
+        cand : (nF + nE,) ndarray
+            The candidate ``z_F`` and its equality multipliers (rows of the step's product).
+        g, lba, uba : ndarray
+            The QP's linear term (n,) and its rows' bounds (m,), where the product writes them.
+        fb : (nfb,) int ndarray
+            Entries of ``z_F`` with a bound; ``lo``, ``hi`` (nfb,) the bounds.
+        Ain : scipy.sparse.csr_matrix
+            The inequality rows on ``z_F`` (nI, nF); ``rows`` (nI,) their indices in ``lba``, ``uba``.
+        free, y_eq, y_slack, g_slack : int ndarray
+            Where ``z_F`` goes in ``x`` (nF), the multipliers and the slacks' bounds in ``y``, the slacks in ``g``.
+        x, y : ndarray
+            OSQP's warm start (n,) and (rows,), written only when the candidate is feasible.
+
+        Raises
+        ------
+        ValueError
+            An array's size, layout or index range is not what the check needs.
+        """
+        nF, nI = Ain.shape[1], Ain.shape[0]
+        nE = cand.size - nF
+        ints = [np.ascontiguousarray(a, dtype=np.intc) for a in (fb, Ain.indptr, Ain.indices, rows, free, y_eq, y_slack,
+                                                                 g_slack)]
+        fb_, ip, ix, ri, fr, ye, ys, gs = ints
+        dbl = [cand, g, lba, uba, lo, hi, x, y]
+        ax = np.ascontiguousarray(Ain.data, dtype=np.float64)
+        for a in dbl:
+            if a.dtype != np.float64 or not a.flags.c_contiguous:
+                raise ValueError("an array does not have the layout of the OSQP candidate check")
+        ok = (nE >= 0 and ip[0] == 0 and ip[-1] == ix.size == ax.size and np.all(np.diff(ip) >= 0)
+              and lba.shape == uba.shape and lo.shape == hi.shape == fb_.shape and ip.shape == (nI + 1,)
+              and ri.shape == (nI,) and fr.shape == (nF,) and ye.shape == (nE,) and ys.shape == gs.shape
+              and (fb_.size == 0 or 0 <= fb_.min() <= fb_.max() < nF) and (ix.size == 0 or ix.max() < nF)
+              and (ri.size == 0 or ri.max() < lba.size) and (fr.size == 0 or fr.max() < x.size)
+              and (ye.size == 0 or ye.max() < y.size) and (ys.size == 0 or ys.max() < y.size)
+              and (gs.size == 0 or gs.max() < g.size) and min((a.min() for a in ints if a.size), default=0) >= 0)
+        if not ok:
+            raise ValueError("the arrays do not have the sizes of the OSQP candidate check")
+        dims = np.array([nF, nE, fb_.size, nI, gs.size], dtype=np.intc)
+        ptrs = (ctypes.c_void_p * 17)(cand.ctypes.data, g.ctypes.data, lba.ctypes.data, uba.ctypes.data,
+                                      fb_.ctypes.data, lo.ctypes.data, hi.ctypes.data, ip.ctypes.data, ix.ctypes.data,
+                                      ax.ctypes.data, ri.ctypes.data, fr.ctypes.data, ye.ctypes.data, ys.ctypes.data,
+                                      gs.ctypes.data, x.ctypes.data, y.ctypes.data)
+        call = functools.partial(self._fn, dims.ctypes.data, ptrs)
+        call.keep = (dims, ptrs, ints, dbl, ax)  # (the addresses stay valid while the call lives)
+        return call
+
+
+def osqp_candidate():
+    """The OSQP backend's compiled candidate check, or ``None`` (no compiler).
+
+    Returns
+    -------
+    callable or None
+        ``c.bind(cand, g, lba, uba, fb, lo, hi, Ain, rows, free, y_eq, y_slack, g_slack, x, y)``.
+    """
+    return _make(4, _OSQPCandidate)
+
+
 def _disabled():
     """No compiled kernels here: no C compiler, or ``MIMO_CMP_NO_COMPILE=1`` (:func:`mimo_cmp.codegen.compiler`,
     read at every call, so the library cached by :func:`_library` is not used once compiling is disabled)."""
@@ -733,7 +844,10 @@ def _library():
         step = lib.cdll.mimo_lmpc_step
         step.argtypes = [ctypes.c_void_p] * 3
         step.restype = i
-        return lib, (fn, prep, fin, step)
+        cand = lib.cdll.mimo_osqp_candidate
+        cand.argtypes = [ctypes.c_void_p] * 2
+        cand.restype = i
+        return lib, (fn, prep, fin, step, cand)
     return lib, None
 
 

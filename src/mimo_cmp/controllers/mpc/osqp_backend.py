@@ -215,7 +215,9 @@ class OSQPBackend(QPBackend):
         n, m = form.n, form.m
         bounded = np.flatnonzero(np.isfinite(form.lbx) | np.isfinite(form.ubx))
         nb = bounded.size
-        L = np.zeros((n + 2 * (nb + m), n + 2 * m))
+        mp = _WarmStartMaps.of(form) if self.settings["lq_warm_start"] else None
+        nc = mp.nF + mp.eq_rows.size if mp is not None and mp.ok else 0
+        L = np.zeros((n + 2 * (nb + m) + nc, n + 2 * m))
         c = np.zeros(L.shape[0])
         L[np.arange(n), np.arange(n)] = 1.0
         c[n:n + nb] = np.maximum(form.lbx[bounded], -_INF)
@@ -224,6 +226,10 @@ class OSQPBackend(QPBackend):
             fin = np.isfinite(np.asarray(getattr(form, name)))
             L[o + np.flatnonzero(fin), col + np.flatnonzero(fin)] = 1.0
             c[o + np.flatnonzero(~fin)] = sign * _INF
+        if nc:  # the unconstrained candidate [z_F; lam] = K [-g_live; lba_live] (:meth:`_WarmStartMaps.candidate`)
+            o = n + 2 * (nb + m)
+            L[o:, mp.g_live] = -mp._K[:, :mp._ng]
+            L[o:, n + mp.b_live] = mp._K[:, mp._ng:]
         return L, c
 
     def attach(self, buffer):
@@ -231,11 +237,25 @@ class OSQPBackend(QPBackend):
         self._q_v = buffer[:n]
         self._l = buffer[n:n + nb + m]
         self._u = buffer[n + nb + m:n + 2 * (nb + m)]
+        self._cand_v = self._cand_call = None
+        o = n + 2 * (nb + m)
+        if self._lq and buffer.size >= o + self._maps.nF + self._maps.eq_rows.size:
+            # the candidate is computed by the controller's product too (vector_layout's last rows): the
+            # dense map over the QP vectors (1 MB at N = 20) is not read in a step
+            mp = self._maps
+            self._cand_v = cand = buffer[o:o + mp.nF + mp.eq_rows.size]
+            from mimo_cmp.controllers.mpc import kernels
+
+            ck = kernels.osqp_candidate()
+            if ck is not None:
+                self._cand_call = ck.bind(cand, self._q_v, self._l[nb:], self._u[nb:], mp._fb, mp._fb_lo, mp._fb_hi,
+                                          mp._Ain, mp.ineq_rows, mp.free, self._y_eq_rows, self._y_slack_rows,
+                                          self._y_slack_g, self._x, self._y)
 
     def _solve_attached(self):
         t0 = time.perf_counter()
         nb = self._nb
-        return self._solve_core(self._q_v, self._l[nb:], self._u[nb:], t0)
+        return self._solve_core(self._q_v, self._l[nb:], self._u[nb:], t0, self._cand_v)
 
     def _solve(self, g, lba, uba):
         t0 = time.perf_counter()
@@ -244,7 +264,9 @@ class OSQPBackend(QPBackend):
         np.minimum(uba, _INF, out=self._u[nb:])
         return self._solve_core(g, lba, uba, t0)
 
-    def _solve_core(self, g, lba, uba, t0):
+    def _solve_core(self, g, lba, uba, t0, cand=None):
+        """One solve on the vectors ``g``, ``lba``, ``uba`` (``cand``: the candidate ``[z_F; lam]`` already computed,
+        or ``None``: computed here from the vectors)."""
         ext = self._ext
         how = "previous"
         if self._tv:
@@ -264,7 +286,7 @@ class OSQPBackend(QPBackend):
                 y[self._tv_slack_rows] = -g[self._tv_slack]
             ext.warm_start(np.array(self._form.primal_guess, dtype=float), y)
             how = "nominal"
-        elif self._lq and self._candidate(g, lba, uba):
+        elif self._lq and self._candidate(g, lba, uba, cand):
             ext.warm_start(self._x, self._y)
             how = "lq"
         elif self._can_shift:
@@ -299,10 +321,16 @@ class OSQPBackend(QPBackend):
             self._ext.update_settings(st)
             self._ct_now = ct
 
-    def _candidate(self, g, lba, uba):
-        """Put the unconstrained candidate into ``self._x``, ``self._y``; whether it is feasible."""
+    def _candidate(self, g, lba, uba, cand=None):
+        """Put the unconstrained candidate into ``self._x``, ``self._y``; whether it is feasible (``cand``: the
+        candidate already computed, ``[z_F; lam]``; checked and written by compiled code where there is some)."""
         mp = self._maps
-        xf, lam = mp.candidate(g, lba)
+        if cand is None:
+            xf, lam = mp.candidate(g, lba)
+        elif self._cand_call is not None:
+            return self._cand_call() == 1
+        else:
+            xf, lam = cand[:mp.nF], cand[mp.nF:]
         if not mp.feasible(xf, lba, uba):
             return False
         self._x[mp.free] = xf
