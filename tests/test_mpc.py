@@ -448,6 +448,8 @@ def test_osqp_candidate_from_the_product_is_the_maps_candidate(compiled, monkeyp
 
     if not compiled:
         monkeypatch.setattr(kernels, "osqp_candidate", lambda: None)
+    # the step in Python around the check (the compiled OSQP step checks inside its one call: tests/test_osqp_capi.py)
+    monkeypatch.setattr(kernels, "osqp_stepper", lambda: None)
     ctrl = MPC(backend="osqp", dp_max=bench.DP_MAX_KPA).design(lin_model)
     seen = {True: 0, False: 0}
     orig = ob.OSQPBackend._candidate

@@ -365,10 +365,10 @@ class MPC(LoopedController):
         # the compiled step (DAQP on its C interface; bound per member on its first attached step): the library
         # loaded now, at design, not in a sample
         self._stepper = None
-        if self._post is not None and layout is not None and self.backend_name == "daqp":
+        if self._post is not None and layout is not None and self.backend_name in ("daqp", "osqp"):
             from mimo_cmp.controllers.mpc import kernels
 
-            self._stepper = kernels.linear_stepper()
+            self._stepper = kernels.linear_stepper() if self.backend_name == "daqp" else kernels.osqp_stepper()
         self._T_cm = np.ascontiguousarray(T.ravel(order="F"))
 
     def set_preview(self, recipe=None, setpoints=None):
@@ -419,7 +419,8 @@ class MPC(LoopedController):
             if self._post is not None:
                 step = "compiled tail"
                 if be.get("interface") == "c_api" and self._stepper is not None:
-                    step = "compiled step (the product, DAQP's C functions and the tail in one call)"
+                    solver = "DAQP" if self.backend_name == "daqp" else "OSQP"
+                    step = f"compiled step (the product, {solver}'s C functions and the tail in one call)"
         return {"formulation": f"{self.qp_form} QP, 4N commands + 10 horizon-wide slacks (exact L-inf penalty)",
                 "solver_interface": be.get("interface", "python"), "step": step}
 
@@ -460,9 +461,11 @@ class MPC(LoopedController):
             v = m.v
             v[self._solo_iy] = y  # ((1, 4) into the (4,) slot: the one row)
             v[self._solo_ir] = r
-            kern = m.kern
+            kern = m.kern if m.attached is m.backend else None  # (the compiled step calls the backend it was bound to)
             rc = None
             if kern is not None:
+                if not m.consts:
+                    self._write_consts(m)
                 rc = kern()
                 if rc == 0:
                     aux = self._solo_aux
@@ -598,7 +601,12 @@ class MPC(LoopedController):
         be = m.backend
         kern = m.kern
         if rc is None:
-            rc = kern() if kern is not None and self._preview is None else -1
+            if kern is not None and self._preview is None and m.attached is be:  # (bound to this backend)
+                if not m.consts:
+                    self._write_consts(m)
+                rc = kern()
+            else:
+                rc = -1
         if rc == 4:  # (the contract's checks come first: only a caller that skipped them gets here)
             raise ValueError("measurement y or reference r contains NaN or inf")
         if rc < 0:
@@ -607,8 +615,7 @@ class MPC(LoopedController):
                 np.dot(self._W, v, out=buf)
             else:  # only the rows that depend on v (the others are constants, written when they may have changed)
                 if not m.consts:
-                    buf[self._W_const_rows] = self._W_const
-                    m.consts = True
+                    self._write_consts(m)
                 buf[self._W_var_rows] = np.dot(self._W_var, v)
         xa = buf[:na]
         if rc == 0 or rc == 2 or rc == 3:
@@ -628,7 +635,8 @@ class MPC(LoopedController):
                 raise RuntimeError("the compiled function returned an error")
             clipped = False
             out = kern.out
-            res = be.result_of(int(out[2]), int(out[1]), float(out[0]), raw.inputs[0].copy() if rc == 0 else None)
+            written = rc == 0 or (rc == 2 and out.size > 3 and out[3] > 0)  # (OSQP: an inaccurate solution is usable)
+            res = be.result_of(int(out[2]), int(out[1]), float(out[0]), raw.inputs[0].copy() if written else None)
         elif m.attached is be and self._preview is None and self._held_fast_ok(r, buf):
             # 2.-3. held, admissible reference: the vectors are already where the backend reads them
             clipped = False
@@ -709,15 +717,33 @@ class MPC(LoopedController):
         return MemberStep(slot, status, fallback, res.iterations, res.solve_time, slack, clipped)
 
     def _bind_step(self, m):
-        """The compiled step for member ``m`` (:func:`~mimo_cmp.controllers.mpc.kernels.linear_stepper`), or ``None``:
-        the backend is not DAQP on its C interface (``DAQPBackend.interface``), there is no compiled tail, or no
-        compiler."""
-        ws = getattr(m.backend, "c_workspace", None)
-        if ws is None or m.raw is None or self._stepper is None:
+        """The compiled step for member ``m``, or ``None``: DAQP on its C interface
+        (:func:`~mimo_cmp.controllers.mpc.kernels.linear_stepper`), OSQP on its C interface with the compiled
+        candidate check (:func:`~mimo_cmp.controllers.mpc.kernels.osqp_stepper`); ``None`` for another backend or
+        interface, without a compiled tail, or without a compiler."""
+        if m.raw is None or self._stepper is None:
             return None
         iy, _, ir, _ = self._v_slices
-        return self._stepper.bind(self._W, m.v, m.buf, self._i_margin, self._i_vec, m.backend._Rinv, ws, m.raw,
+        be = m.backend
+        if self.backend_name == "osqp":
+            if getattr(be, "interface", None) != "c_api" or getattr(be, "_cand_call", None) is None:
+                return None
+            if self._W_var is None:
+                return self._stepper.bind(self._W, np.arange(self._W.shape[0]), m.v, m.buf, self._i_margin,
+                                          iy.start, ir.start, be, m.raw)
+            return self._stepper.bind(self._W_var, self._W_var_rows, m.v, m.buf, self._i_margin, iy.start, ir.start,
+                                      be, m.raw)
+        ws = getattr(be, "c_workspace", None)
+        if ws is None:
+            return None
+        return self._stepper.bind(self._W, m.v, m.buf, self._i_margin, self._i_vec, be._Rinv, ws, m.raw,
                                   iy.start, ir.start)
+
+    def _write_consts(self, m):
+        """Write the product's constant rows into member ``m``'s buffer (nothing to write for a whole product)."""
+        if self._W_var is not None:
+            m.buf[self._W_const_rows] = self._W_const
+        m.consts = True
 
     def _held_fast_ok(self, r, buf):
         """:meth:`_held_target_ok` from the margins the step's product computed (one ``min``)."""

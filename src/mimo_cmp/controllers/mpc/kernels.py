@@ -43,7 +43,7 @@ import functools
 import numpy as np
 
 __all__ = ["CONDENSE_C", "PREPARE_ARRAYS", "condenser", "condense_numpy", "finisher", "linear_stepper",
-           "osqp_candidate", "preparer"]
+           "osqp_candidate", "osqp_stepper", "preparer"]
 
 #: The kernel's C (compiled with :data:`mimo_cmp.codegen.DEFAULT_FLAGS`: no contraction to fused multiply-adds,
 #: though only copies are done here; the products are BLAS's).
@@ -457,6 +457,90 @@ int mimo_osqp_candidate(const int *d, void *const *p)
         y[ysl[i]] = -g[gsl[i]];
     return 1;
 }
+
+typedef int (*osqp_ws_t)(void *, const double *, const double *);
+typedef int (*osqp_vec_t)(void *, const double *, const double *, const double *);
+typedef int (*osqp_solve_t)(void *);
+typedef int (*osqp_rho_t)(void *, double);
+typedef int (*osqp_set_t)(void *, const void *);
+
+/* The linear MPC's step on a held reference with OSQP through its C functions (controller.MPC._step_member and
+   osqp_backend.OSQPBackend._solve_core): the product on the rows that depend on v (the constant rows of buf hold
+   their values), the held target's margins, the unconstrained candidate's check and warm start
+   (mimo_osqp_candidate), osqp_warm_start, the termination test every iteration, osqp_update_data_vec,
+   osqp_solve, rho put back if the solve adapted it, z = OSQP's x, and the compiled tail on z.
+   d = [rows of Wv, columns, the margins' rows [d2, d3), the first entries of y and r in v, n, the offsets of
+   q, l and u in buf, rows of l and u, put rho back (0/1), a shifted warm start exists (0/1), the termination
+   test may be set (0/1)];
+   p = [Wv, v, buf, tmp, the rows of buf that Wv gives (int), dgemv, the candidate's d and p, the solver,
+   osqp_warm_start, osqp_update_data_vec, osqp_solve, osqp_update_rho, osqp_update_settings, its settings,
+   &settings.check_termination, &info.status_val, &info.iter, &info.rho_updates, solution x, the warm start x
+   and y, z, the backend's flags (int: can shift, last warm start), the tail, its arg, res, iw and w arrays,
+   &rho]; out = [seconds from the candidate to z, iterations, OSQP's status, z written (0/1)].
+   Returns 0 (solved: z and the tail done), 1 (a margin below -1e-9 or NaN, or the candidate not feasible: only
+   the product done), 2 (not solved: out[2]; z written if the status is usable), 3 (the tail or an OSQP call
+   returned an error) or 4 (a NaN or an infinity in y or r: nothing done). */
+int mimo_osqp_step(const int *d, void *const *p, double *out)
+{
+    const dgemv_t gemv = (dgemv_t) p[5];
+    char tr = 'T';
+    int one = 1, nr = d[0], nc = d[1], n = d[6];
+    double d1 = 1.0, d0 = 0.0;
+    const double *v = (const double *) p[1];
+    double *buf = (double *) p[2], *tmp = (double *) p[3];
+    const int *rows = (const int *) p[4];
+    for (int i = 0; i < 4; ++i)
+        if (!isfinite(v[d[4] + i]) || !isfinite(v[d[5] + i]))
+            return 4;
+    gemv(&tr, &nc, &nr, &d1, (double *) p[0], &nc, v, &one, &d0, tmp, &one);
+    for (int i = 0; i < nr; ++i)
+        buf[rows[i]] = tmp[i];
+    for (int i = d[2]; i < d[3]; ++i)
+        if (!(buf[i] >= -1e-9))
+            return 1;
+    struct timespec t0, t1;
+    clock_gettime(CLOCK_MONOTONIC, &t0);
+    if (mimo_osqp_candidate((const int *) p[6], (void *const *) p[7]) != 1)
+        return 1;
+    void *solver = p[8];
+    if (((osqp_ws_t) p[9])(solver, (const double *) p[20], (const double *) p[21]))
+        return 3;
+    int *ct = (int *) p[15];
+    if (d[13] && *ct != 1) {  /* the termination test every iteration (a check_termination of 0 stays 0) */
+        *ct = 1;
+        if (((osqp_set_t) p[13])(solver, p[14]))
+            return 3;
+    }
+    if (((osqp_vec_t) p[10])(solver, buf + d[7], buf + d[8], buf + d[9]))
+        return 3;
+    if (((osqp_solve_t) p[11])(solver))
+        return 3;
+    const int status = *(const int *) p[16];
+    if (*(const int *) p[18] && d[11]) {  /* a solve that adapted rho: back to the nominal value */
+        if (((osqp_rho_t) p[12])(solver, *(const double *) p[29]))
+            return 3;
+    }
+    const int usable = status == 1 || status == 2;
+    if (usable) {
+        const double *x = (const double *) p[19];
+        double *z = (double *) p[22];
+        for (int i = 0; i < n; ++i)
+            z[i] = x[i];
+    }
+    clock_gettime(CLOCK_MONOTONIC, &t1);
+    int *flags = (int *) p[23];
+    flags[0] = usable && d[12];
+    flags[1] = 1;
+    out[0] = (double) (t1.tv_sec - t0.tv_sec) + 1e-9 * (double) (t1.tv_nsec - t0.tv_nsec);
+    out[1] = *(const int *) p[17];
+    out[2] = status;
+    out[3] = usable;
+    if (status != 1)
+        return 2;
+    if (((casadi_fn_t) p[24])((const double **) p[25], (double **) p[26], (long long *) p[27], (double *) p[28], 0))
+        return 3;
+    return 0;
+}
 """
 
 
@@ -791,6 +875,101 @@ class _OSQPCandidate:
         return call
 
 
+class _OSQPStepper:
+    """The compiled step of the linear MPC with OSQP's C interface (:meth:`~mimo_cmp.controllers.mpc.controller.MPC.
+    _step_member`, :meth:`~mimo_cmp.controllers.mpc.osqp_backend.OSQPBackend._solve_core`)."""
+
+    def __init__(self, fn, source):
+        from mimo_cmp.codegen import blas_pointer
+
+        self._fn, self.source = fn, source
+        self._gemv = blas_pointer("dgemv")
+
+    def bind(self, Wv, rows, v, buf, margins, iy, ir, backend, raw):
+        """A call without arguments on one member's arrays, returning the C function's code (0: solved, the tail's
+        outputs in ``raw.outputs``; 1: a margin failed or the candidate is not feasible, only the product done;
+        2: not solved, OSQP's status in ``call.out[2]``, ``z`` written if ``call.out[3]``; 3: an error; 4: a NaN or
+        an infinity in ``y`` or ``r``, nothing done), with ``[seconds, iterations, status, z written]`` in
+        ``call.out``.
+
+        Parameters
+        ----------
+        Wv : (k, cols) ndarray
+            The rows of the step's product that depend on ``v`` (C order); ``rows`` (k,) int their rows in ``buf``.
+        v : (cols,) ndarray
+            The member vector; ``buf`` the product's output (its constant rows already written).
+        margins : slice
+            Rows of ``buf`` that must be >= -1e-9 (the held target's margins).
+        iy, ir : int
+            First entries of the reading and the set pressure in ``v`` (checked finite first).
+        backend : OSQPBackend
+            Set up on OSQP's C interface and attached to ``buf`` (its vectors and candidate read from it), with a
+            compiled candidate check.
+        raw : mimo_cmp.codegen.RawCall
+            The compiled tail; ``z`` is written into its first input, ``buf`` must be its second.
+
+        Raises
+        ------
+        ValueError
+            The backend or an array is not what the step needs.
+        """
+        from mimo_cmp.controllers.mpc import osqp_capi
+
+        solver, cand = backend._ext, backend._cand_call
+        if not isinstance(solver, osqp_capi.Solver) or cand is None:
+            raise ValueError("the OSQP step needs the backend on OSQP's C interface with a compiled candidate check")
+        k, nc = Wv.shape
+        z = raw.inputs[0]
+        rows = np.ascontiguousarray(rows, dtype=np.intc)
+        for a in (Wv, v, buf, z):
+            if a.dtype != np.float64 or not a.flags.c_contiguous:
+                raise ValueError("an array does not have the layout of the linear MPC's compiled OSQP step")
+        base = buf.ctypes.data
+        off = [(a.ctypes.data - base) // 8 for a in (backend._q_v, backend._l, backend._u)]
+        if not (v.shape == (nc,) and rows.shape == (k,) and (k == 0 or 0 <= rows.min() <= rows.max() < buf.size)
+                and raw.inputs[1] is buf and z.shape == (solver.n,) and backend._q_v.size == solver.n
+                and backend._l.size == backend._u.size == solver.m and 0 <= iy <= nc - 4 and 0 <= ir <= nc - 4
+                and 0 <= margins.start <= margins.stop <= buf.size
+                and all(0 <= o and o + sz <= buf.size for o, sz in zip(off, (solver.n, solver.m, solver.m)))):
+            raise ValueError("the arrays do not have the sizes of the linear MPC's compiled OSQP step")
+        tmp = np.empty(k)
+        info, st = solver.info, solver.settings
+        addr = ctypes.addressof
+        rho = ctypes.c_double(backend._rho)
+        flags = backend._flags
+        dims = np.array([k, nc, margins.start, margins.stop, iy, ir, solver.n, off[0], off[1], off[2],
+                         solver.m, int(backend._reset_rho), int(backend._shift is not None), int(backend._ct > 0)],
+                        dtype=np.intc)
+        cd, cp = cand.args
+        ws, upd, slv, urho = solver.addresses()[1:]
+        ptrs = (ctypes.c_void_p * 30)(
+            Wv.ctypes.data, v.ctypes.data, base, tmp.ctypes.data, rows.ctypes.data, self._gemv, cd,
+            ctypes.addressof(cp), solver.handle, ws, upd, slv, urho,
+            ctypes.cast(solver._lib.osqp_update_settings, ctypes.c_void_p).value, addr(st),
+            addr(st) + type(st).check_termination.offset, addr(info) + type(info).status_val.offset,
+            addr(info) + type(info).iter.offset, addr(info) + type(info).rho_updates.offset, solver._x.ctypes.data,
+            backend._x.ctypes.data, backend._y.ctypes.data, z.ctypes.data, flags.ctypes.data, *raw.addresses(),
+            addr(rho))
+        out = np.zeros(4)
+        call = functools.partial(self._fn, dims.ctypes.data, ptrs, out.ctypes.data)
+        call.out = out
+        # (the addresses stay valid while the call lives: it holds everything they point into, the solver included)
+        call.keep = (Wv, rows, v, buf, tmp, dims, ptrs, rho, backend, solver, backend._x, backend._y, flags, cand,
+                     raw)
+        return call
+
+
+def osqp_stepper():
+    """The compiled step of the linear MPC with OSQP's C interface, or ``None`` (no compiler).
+
+    Returns
+    -------
+    callable or None
+        ``s.bind(Wv, rows, v, buf, margins, iy, ir, backend, raw)``: a call on one member's arrays.
+    """
+    return _make(5, _OSQPStepper)
+
+
 def osqp_candidate():
     """The OSQP backend's compiled candidate check, or ``None`` (no compiler).
 
@@ -847,7 +1026,10 @@ def _library():
         cand = lib.cdll.mimo_osqp_candidate
         cand.argtypes = [ctypes.c_void_p] * 2
         cand.restype = i
-        return lib, (fn, prep, fin, step, cand)
+        ostep = lib.cdll.mimo_osqp_step
+        ostep.argtypes = [ctypes.c_void_p] * 3
+        ostep.restype = i
+        return lib, (fn, prep, fin, step, cand, ostep)
     return lib, None
 
 

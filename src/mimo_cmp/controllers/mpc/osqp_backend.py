@@ -51,6 +51,7 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 
+from mimo_cmp.controllers.mpc import osqp_capi
 from mimo_cmp.controllers.mpc.backends import OSQP_SCHEMA, QPBackend, SolveResult, _flag, _osqp_status
 
 #: OSQP's infinity (``osqp.constant("OSQP_INFTY")``)
@@ -108,6 +109,49 @@ class OSQPBackend(QPBackend):
     }
     SCHEMA = {**OSQP_SCHEMA, "shift_warm_start": _flag, "lq_warm_start": _flag}
 
+    @property
+    def interface(self):
+        """How OSQP is called: ``"c_api"`` (OSQP's C functions directly, :mod:`~mimo_cmp.controllers.mpc.osqp_capi`;
+        the same solves as through ``osqp.OSQP``) or ``"python"`` (``osqp.OSQP``: a QP whose matrices change, or the C
+        interface unavailable here). Before :meth:`setup`, what a constant QP would get; after, what the setup chose."""
+        if "_ext" in self.__dict__:
+            return "c_api" if isinstance(self._ext, osqp_capi.Solver) else "python"
+        return "c_api" if osqp_capi.unavailable() is None else "python"
+
+    def describe(self) -> dict:
+        why = osqp_capi.unavailable()
+        if why is None and self.interface == "python":
+            why = "a QP whose matrices change: osqp.OSQP"
+        return {**super().describe(), "interface": self.interface, "interface_reason": why}
+
+    #: what :attr:`last_warm_start` says, by the code in ``_flags[1]`` (written by compiled code too)
+    _HOW = (None, "lq", "shift", "previous", "nominal")
+
+    @property
+    def last_warm_start(self):
+        flags = self.__dict__.get("_flags")
+        return None if flags is None else self._HOW[flags[1]]
+
+    @last_warm_start.setter
+    def last_warm_start(self, how):
+        self._flags[1] = self._HOW.index(how)
+
+    @property
+    def _can_shift(self):
+        """Whether the next solve may start from the last solution shifted (it was usable and there is a shift)."""
+        return bool(self._flags[0])
+
+    @_can_shift.setter
+    def _can_shift(self, value):
+        self._flags[0] = bool(value)
+
+    def result_of(self, flag, iterations, seconds, z):
+        """The :class:`SolveResult` of a solve made by compiled code (``flag``: OSQP's status value; the status read
+        from OSQP's info as :meth:`_solve_core` reads it), its ``iterations``, the time, and ``z`` (used if usable)."""
+        native = self._ext.info.status
+        status = _osqp_status(native)
+        return SolveResult(z if status in ("ok", "inaccurate") else None, status, iterations, seconds, native)
+
     def _check_combination(self):
         st = self.settings
         if st["eps_abs"] == 0 and st["eps_rel"] == 0:
@@ -141,19 +185,24 @@ class OSQPBackend(QPBackend):
             ident = sp.csc_matrix((np.ones(nb), (np.arange(nb), bounded)), shape=(nb, n))
             A = sp.vstack([ident, sp.csc_matrix(form.Acon)], format="csc")
             P = sp.triu(sp.csc_matrix(form.H), format="csc")
+        self._flags = np.zeros(2, dtype=np.intc)  # [can shift, last warm start] (see the properties)
         self._l = np.maximum(np.concatenate([form.lbx[bounded], lba]), -_INF)
         self._u = np.minimum(np.concatenate([form.ubx[bounded], uba]), _INF)
-        solver = osqp.OSQP()
         settings = dict(self.settings)
         shift = settings.pop("shift_warm_start")
         lq = settings.pop("lq_warm_start")
-        solver.setup(P=P, q=g, A=A, l=self._l, u=self._u, **settings)
-        self._solver = solver
+        if not tv and osqp_capi.unavailable() is None:
+            # OSQP's C functions called directly: the calls osqp.OSQP makes, without its pybind11 objects
+            self._solver = self._ext = osqp_capi.Solver(P, g, A, self._l, self._u, settings)
+        else:
+            solver = osqp.OSQP()
+            solver.setup(P=P, q=g, A=A, l=self._l, u=self._u, **settings)
+            self._solver = solver
+            self._ext = solver._solver  # the compiled solver: update_data_vec, warm_start, solve, info, solution
         self._form = form
         self._q0 = np.asarray(g)
         self._rho = float(settings["rho"])
         self._reset_rho = bool(settings["adaptive_rho"])
-        self._ext = solver._solver  # the compiled solver: update_data_vec, warm_start, solve, info, solution
         # termination checked every iteration after the candidate (it is confirmed after one), every
         # ``check_termination`` iterations otherwise
         self._ct = int(settings["check_termination"])
@@ -315,6 +364,12 @@ class OSQPBackend(QPBackend):
 
     def _set_check(self, ct):
         """Termination test every ``ct`` iterations (OSQP's settings updated only when it changes)."""
+        if isinstance(self._ext, osqp_capi.Solver):  # (the setting itself: compiled code may change it too)
+            st = self._ext.settings
+            if ct != st.check_termination and self._ct > 0:
+                st.check_termination = ct
+                self._ext.update_settings(st)
+            return
         if ct != self._ct_now and self._ct > 0:
             st = self._solver.settings
             st.check_termination = ct
