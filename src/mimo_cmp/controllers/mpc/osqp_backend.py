@@ -38,8 +38,19 @@ the numbers and the commands):
 
 The Python wrapper's ``update``/``solve`` add about 40 us per step
 (dictionary of the info, an ``OSQP_INFTY`` lookup and clipping), so the
-compiled solver object is called directly; infinite bounds are replaced by
-``±OSQP_INFTY`` once, in place.
+solver is called directly: through OSQP's C functions
+(:mod:`~mimo_cmp.controllers.mpc.osqp_capi`, the same calls and bits, about
+20 us less again per step) for a constant QP where they can be used, through
+the extension's pybind11 solver object otherwise (:attr:`OSQPBackend.interface`
+says which); infinite bounds are replaced by ``±OSQP_INFTY`` once, in place.
+
+On a held reference the controller's step product also gives the unconstrained
+candidate (the rows of :meth:`OSQPBackend.vector_layout` after ``u``: the
+candidate's dense map composed with the product's, 680 x 32 numbers instead of
+the map's 680 x 186 over the QP vectors), which compiled code checks and writes
+as the warm start (:func:`~mimo_cmp.controllers.mpc.kernels.osqp_candidate`;
+NumPy without a compiler); with the C interface the whole step is one compiled
+call (:func:`~mimo_cmp.controllers.mpc.kernels.osqp_stepper`).
 """
 
 from __future__ import annotations
