@@ -684,3 +684,5 @@ def test_speed_table_times_the_step_around_the_solve(default_plant):
     assert (df.step_median_us >= df.solve_median_us).all() and (df.step_over_solve >= 1.0).all()
     assert (df.reference_us > 0).all() and np.isfinite(df.reference_us).all()
     assert (df.n_not_ok == 0).all() and (df.n_steps == 30).all()
+    # reading the record after the step is timed apart (the one-run path assembles it then): positive, finite
+    assert (df.record_median_us > 0).all() and np.isfinite(df.record_median_us).all()

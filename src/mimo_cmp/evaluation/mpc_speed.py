@@ -113,7 +113,9 @@ class _Recorder(Controller):
     """Delegates to a controller and keeps ``info.solve_time``, statuses, the two phases of a real-time NMPC
     (``feedback_time``, ``preparation_time``, NaN for others), the wall time of every step (``perf_counter`` around
     the controller's ``step`` alone: the recorder's own bookkeeping, and its CPU clock, a system call of a
-    microsecond or more, are outside it) and its CPU time."""
+    microsecond or more, are outside it), its CPU time, and the wall time of reading the step's record
+    (``info``) after it: a controller that assembles its record when it is read (the linear MPC's one-run path)
+    spends that time after the command is out, and the tables show it (``record_median_us``)."""
 
     def __init__(self, inner):
         super().__init__(dt=inner.dt, u_min=inner.u_min, u_max=inner.u_max)
@@ -123,7 +125,7 @@ class _Recorder(Controller):
 
     def _clear(self):
         self.solve_times, self.statuses, self.iterations, self.step_times = [], [], [], []
-        self.feedback_times, self.preparation_times, self.cpu_times = [], [], []
+        self.feedback_times, self.preparation_times, self.cpu_times, self.record_times = [], [], [], []
 
     def reset(self, *, y0=None, u0=None):
         self.inner.reset(y0=y0, u0=u0)
@@ -136,7 +138,9 @@ class _Recorder(Controller):
         t1 = time.perf_counter()
         self.cpu_times.append(time.thread_time() - c0)
         self.step_times.append(t1 - t0)
+        t2 = time.perf_counter()
         self._info = self.inner.info
+        self.record_times.append(time.perf_counter() - t2)
         self.solve_times.append(self._info.solve_time)
         self.statuses.append(self._info.status)
         self.iterations.append(self._info.iterations)
@@ -161,6 +165,7 @@ def _row(be, N, rec, res, run_sc):
         "solve_median_us": np.median(st), "solve_p99_us": np.percentile(st, 99), "solve_max_us": st.max(),
         "step_median_us": np.median(full), "step_p99_us": np.percentile(full, 99),
         "step_cpu_median_us": np.median(cpu), "step_cpu_p99_us": np.percentile(cpu, 99),
+        "record_median_us": np.median(np.array(rec.record_times[1:]) * 1e6),
         "feedback_median_us": np.median(fb) if phases else np.nan,
         "feedback_p99_us": np.percentile(fb, 99) if phases else np.nan,
         "preparation_median_us": np.median(pr) if phases else np.nan,
@@ -180,7 +185,8 @@ def speed_table(plant, *, horizons=HORIZONS, backends=BACKENDS, duration=4.0, nm
     cost milliseconds); the real-time NMPC runs the speed scenario like the linear MPCs.
     ``ratio_to_osqp`` is the solve median over OSQP's at the same N; ``step_ratio_to_daqp``
     the whole-step median over the DAQP linear MPC's at the same N, in the same run. ``step_*``: the controller's
-    ``step`` call (:class:`_Recorder`); ``reference_us``: the machine's speed index
+    ``step`` call (:class:`_Recorder`); ``record_median_us``: reading its record (``info``) after it, outside
+    ``step_*``; ``reference_us``: the machine's speed index
     (:func:`~mimo_cmp.evaluation.realtime.reference_us`) just before each run (this 2-core machine's speed moves
     by up to 2x within minutes: compare rows of one run, or normalise by it).
     """
@@ -289,9 +295,11 @@ def rti_table(plant, *, horizon=20, duration=4.0, nmpc_duration=0.5, seed=0, log
                 else sc
             ctrl = make()
             rec = _Recorder(ctrl)
+            ref_us = reference_us(50)  # the machine's speed just before this run (it moves by up to 2x)
             res = simulate(plant, rec, run_sc)
             row = _row(name, horizon, rec, res, run_sc)
             row["scenario_group"] = sc_name
+            row["reference_us"] = ref_us
             rows.append(row)
             settings[name] = ctrl.design_info() if name == RTI_BACKEND else ctrl.hyperparameters().get(
                 "solver_settings", ctrl.hyperparameters().get("ipopt_options"))

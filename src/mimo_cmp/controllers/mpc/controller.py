@@ -28,7 +28,7 @@ from collections import Counter
 import numpy as np
 import scipy.linalg
 
-from mimo_cmp.controllers.base import Capabilities, LoopedController, MemberStep
+from mimo_cmp.controllers.base import _ONE_FALSE, Capabilities, LoopedController, LoopedStepInfo, MemberStep
 from mimo_cmp.controllers.mpc.backends import USABLE, QPBackend, SolveResult
 from mimo_cmp.controllers.mpc.formulation import (
     N_SLACK,
@@ -64,6 +64,18 @@ _MIN, _MAX, _SUM = np.minimum.reduce, np.maximum.reduce, np.add.reduce
 _NDARRAY, _F8 = np.ndarray, np.dtype(float)
 #: :attr:`MPC.info`'s mark of a step done by the compiled step alone (its record is read from the call's outputs)
 _COMPILED = object()
+
+
+def _read_only(a):
+    a = np.asarray(a)
+    a.setflags(write=False)
+    return a
+
+
+#: read-only records shared by the compiled step's records of the usual step (no valve at a rail, no slack): never
+#: written, so safe to share, as the one-member flags of the base class's records
+_NO_SAT = {True: _read_only(np.zeros(N_U, dtype=bool)), False: _read_only(np.zeros((1, N_U), dtype=bool))}
+_ZERO_SLACK = _read_only(np.zeros(1))
 
 #: a returned plan that violates a hard limit by more than this is rejected as garbage, V;
 #: smaller violations (first-order solvers meet constraints only to their tolerance) are
@@ -514,12 +526,26 @@ class MPC(LoopedController):
         src = self._info_src
         if src is not None:
             self._info_src = None
-            if src is _COMPILED:  # the compiled step's outputs, read as _step_member reads them
-                aux, out = self._solo_aux, self._solo.kern.out
-                src = MemberStep(aux[:N_U], "ok", False, int(out[1]), float(out[0]), float(aux[4]), False,
-                                 aux[6:6 + N_U] > 0.5)
-            self._info = self._one_run_info(src, self._solo_single)
+            self._info = self._compiled_info() if src is _COMPILED else self._one_run_info(src, self._solo_single)
         return self._info
+
+    def _compiled_info(self):
+        """The record of a step done by the compiled step alone, read from its outputs as :meth:`_step_member` reads
+        them (the same fields and values as the general path's record; the usual all-clear saturation flags and
+        zero slack as shared read-only arrays)."""
+        a = self._solo_aux.tolist()  # [u (4), slack, sum z, saturated (4), violation]
+        o = self._solo.kern.out.tolist()  # [seconds, iterations, exit flag, ...]
+        single = self._solo_single
+        if a[6] > 0.5 or a[7] > 0.5 or a[8] > 0.5 or a[9] > 0.5:
+            sat = np.array(a[6:6 + N_U]) > 0.5
+            sat = sat if single else sat[None, :]
+        else:
+            sat = _NO_SAT[single]
+        info = object.__new__(LoopedStepInfo)  # (as LoopedController._one_run_info)
+        info.__dict__.update(saturated=sat, status="ok", fallback=False, iterations=int(o[1]), solve_time=o[0],
+                             flags=None, statuses=("ok",), fallbacks=_ONE_FALSE,
+                             slack=_ZERO_SLACK if a[4] == 0.0 else np.array([a[4]]), reference_clipped=_ONE_FALSE)
+        return info
 
     def _init_member(self, b, y):
         f = self.form
