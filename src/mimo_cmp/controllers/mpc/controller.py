@@ -161,8 +161,8 @@ class _Member:
         self.backend = None
         self.attached = None  # the backend that reads its vectors from ``buf`` (None: none yet)
         self.raw = None  # the compiled tail of the step (mimo_cmp.codegen.RawCall), if any
-        self.kern = None  # the compiled step (kernels.linear_stepper, DAQP's C interface), if any
-        self.consts = False  # whether the product's constant rows hold their values (MPC._product)
+        self.kern = None  # the compiled step (kernels.linear_stepper or osqp_stepper: a solver's C interface), if any
+        self.consts = False  # whether the product's constant rows hold their values (MPC._write_consts)
 
     @property
     def plan(self):
@@ -374,8 +374,8 @@ class MPC(LoopedController):
         self._exact = bool(make_backend(self.backend_name, self.solver_settings).EXACT)
         self._post = _compiled_post(na, self.qp.n, self._W.shape[0], self._i_lo.start, self._i_hi.start, f.nU)
         self._post_prm = np.concatenate([f.u_op, [self.u_min, self.u_max, self.settings.du_max, 0.0]])
-        # the compiled step (DAQP on its C interface; bound per member on its first attached step): the library
-        # loaded now, at design, not in a sample
+        # the compiled step (DAQP or OSQP on its C interface; bound per member on its first attached step): the
+        # library loaded now, at design, not in a sample
         self._stepper = None
         if self._post is not None and layout is not None and self.backend_name in ("daqp", "osqp"):
             from mimo_cmp.controllers.mpc import kernels
@@ -462,8 +462,9 @@ class MPC(LoopedController):
         (no preview: the drivers' case) takes a short path from its second step on: the same checks (float arrays
         of the first step's shape, finite), the same member step, without the general loop's batch handling; and
         the step's record (:attr:`info`) is assembled when it is read, after the command is out, not before it.
-        With DAQP's compiled step (:func:`~mimo_cmp.controllers.mpc.kernels.linear_stepper`) the whole sample is
-        then one C call and a handful of Python statements. Commands, records and counters are the general path's,
+        With a compiled step (DAQP's or OSQP's: :func:`~mimo_cmp.controllers.mpc.kernels.linear_stepper`,
+        :func:`~mimo_cmp.controllers.mpc.kernels.osqp_stepper`) the whole sample is then one C call and a handful of
+        Python statements. Commands, records and counters are the general path's,
         bit for bit (tests/test_mpc.py); anything else (another shape or type, a NaN, a failed solve) goes the
         general way, which says what is wrong.
         """
