@@ -68,7 +68,7 @@ def test_solver_is_osqp_bit_for_bit_over_warm_started_solves(seed):
 
 def test_solver_refuses_bad_input():
     P, A, lo, hi, rng = _problem(3)
-    n, m = P.shape[0], A.shape[0]
+    n = P.shape[0]
     q = np.zeros(n)
     with pytest.raises(ValueError, match="unknown OSQP setting"):
         osqp_capi.Solver(P, q, A, lo, hi, {"rho_typo": 1.0})

@@ -36,6 +36,8 @@ import weakref
 
 import numpy as np
 
+from mimo_cmp.controllers.mpc.cbind import bind_functions, version_refusal
+
 __all__ = ["TESTED_VERSIONS", "LDPWorkspace", "unavailable"]
 
 #: DAQP versions whose C structs are declared here (prefixes of ``daqp.__version__``-like strings)
@@ -83,15 +85,6 @@ _FUNCTIONS = {  # name: (restype, argtypes)
 }
 
 
-def _version():
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("daqp")
-    except PackageNotFoundError:
-        return None
-
-
 @functools.lru_cache(maxsize=1)
 def _binding():
     """``(library, settings offset, None)`` or ``(None, None, reason)``; the self-test included."""
@@ -99,14 +92,11 @@ def _binding():
         import daqp
     except ImportError:
         return None, None, "daqp is not installed"
-    ver = _version()
-    if ver is None or not any(ver.startswith(p) for p in TESTED_VERSIONS):
-        return None, None, f"daqp {ver}: its C structs are declared here for {', '.join(TESTED_VERSIONS)}x only"
+    why = version_refusal("daqp", TESTED_VERSIONS)
+    if why:
+        return None, None, why
     try:
-        lib = ctypes.CDLL(daqp.__file__)
-        for name, (res, args) in _FUNCTIONS.items():
-            fn = getattr(lib, name)
-            fn.restype, fn.argtypes = res, args
+        lib = bind_functions(daqp.__file__, _FUNCTIONS)
     except (OSError, AttributeError) as exc:
         return None, None, f"daqp's C functions are not reachable: {exc}"
     block = ctypes.create_string_buffer(_WORK_BYTES)

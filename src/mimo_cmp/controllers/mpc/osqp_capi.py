@@ -35,6 +35,8 @@ import weakref
 
 import numpy as np
 
+from mimo_cmp.controllers.mpc.cbind import bind_functions, version_refusal
+
 __all__ = ["TESTED_VERSIONS", "Solver", "unavailable"]
 
 #: OSQP versions whose C structs are declared here (prefixes of the package version)
@@ -108,15 +110,6 @@ _FUNCTIONS = {  # name: (restype, argtypes)
 }
 
 
-def _version():
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("osqp")
-    except PackageNotFoundError:
-        return None
-
-
 @functools.lru_cache(maxsize=1)
 def _binding():
     """``(library, settings struct class, None)`` or ``(None, None, reason)``; the self-test included."""
@@ -124,16 +117,13 @@ def _binding():
         from osqp import ext_builtin as ext
     except ImportError:
         return None, None, "osqp (with its built-in extension) is not installed"
-    ver = _version()
-    if ver is None or not any(ver.startswith(p) for p in TESTED_VERSIONS):
-        return None, None, f"osqp {ver}: its C structs are declared here for {', '.join(TESTED_VERSIONS)}x only"
+    why = version_refusal("osqp", TESTED_VERSIONS)
+    if why:
+        return None, None, why
     if getattr(ext, "OSQP_USE_LONG", 1) or getattr(ext, "OSQP_USE_FLOAT", 1):
         return None, None, "this osqp build uses long integers or single precision: not declared here"
     try:
-        lib = ctypes.CDLL(ext.__file__)
-        for name, (res, args) in _FUNCTIONS.items():
-            fn = getattr(lib, name)
-            fn.restype, fn.argtypes = res, args
+        lib = bind_functions(ext.__file__, _FUNCTIONS)
     except (OSError, AttributeError) as exc:
         return None, None, f"osqp's C functions are not reachable: {exc}"
     ref = ext.OSQPSettings()
