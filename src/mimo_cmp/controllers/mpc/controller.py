@@ -469,40 +469,49 @@ class MPC(LoopedController):
         general way, which says what is wrong.
         """
         m = self._solo
-        if (m is not None and type(y) is _NDARRAY and type(r) is _NDARRAY and y.shape == self._solo_shape
+        if not (m is not None and type(y) is _NDARRAY and type(r) is _NDARRAY and y.shape == self._solo_shape
                 and r.shape == y.shape and y.dtype is _F8 and r.dtype is _F8):
-            v = m.v
-            v[self._solo_iy] = y  # ((1, 4) into the (4,) slot: the one row)
-            v[self._solo_ir] = r
-            kern = m.kern if m.attached is m.backend else None  # (the compiled step calls the backend it was bound to)
-            rc = None
-            if kern is not None:
-                if not m.consts:
-                    self._write_consts(m)
-                rc = kern()
-                if rc == 0:
-                    aux = self._solo_aux
-                    if math.isfinite(aux[5]) and (self._exact or aux[10] <= _CHECK_TOL):  # as _step_member's
-                        m.keep(self._solo_z.copy())
-                        m.plan_age = 0
-                        self.counters["ok"] += 1
-                        self._k += 1
-                        self._info_src = _COMPILED
-                        return self._solo_u.copy()
-                elif rc == 4:  # a NaN or an infinity: the general path's checks say which
-                    m = None
-            elif not math.isfinite(self._solo_vy @ self._solo_vr):  # (as _check_io: then its exact checks)
-                m = None
-            if m is not None:
-                o = self._step_member(m, self._solo_vy, self._solo_vr, rc)
+            return self._general_step(y, r)
+        v = m.v
+        v[self._solo_iy] = y  # ((1, 4) into the (4,) slot: the one row)
+        v[self._solo_ir] = r
+        kern = m.kern if m.attached is m.backend else None  # (the compiled step calls the backend it was bound to)
+        rc = None
+        if kern is not None:
+            if not m.consts:
+                self._write_consts(m)
+            rc = kern()
+            if rc == 0 and self._accept_compiled(m):
                 self._k += 1
-                self._info_src = o
-                return o.u.copy() if self._solo_single else o.u[None, :].copy()
+                self._info_src = _COMPILED
+                return self._solo_u.copy()
+            if rc == 4:  # a NaN or an infinity: the general path's checks say which
+                return self._general_step(y, r)
+        elif not math.isfinite(self._solo_vy @ self._solo_vr):  # (as _check_io: then its exact checks)
+            return self._general_step(y, r)
+        o = self._step_member(m, self._solo_vy, self._solo_vr, rc)
+        self._k += 1
+        self._info_src = o
+        return o.u.copy() if self._solo_single else o.u[None, :].copy()
+
+    def _general_step(self, y, r):
+        """The contract's general step (:meth:`LoopedController.step`), then the one-run path set up if it can be."""
         self._info_src = None
         u = super().step(y, r)
         if self._solo is None:
             self._arm(y)
         return u
+
+    def _accept_compiled(self, m):
+        """Whether the compiled step's plan for member ``m`` is valid (its sum finite; an inexact solver's inside
+        the limits), and if so kept as the plan and counted ``"ok"``."""
+        aux = m.raw.outputs[1]
+        if not (math.isfinite(aux[5]) and (self._exact or aux[10] <= _CHECK_TOL)):
+            return False
+        m.keep(m.raw.inputs[0].copy())
+        m.plan_age = 0
+        self.counters["ok"] += 1
+        return True
 
     def _arm(self, y):
         """Set the one-run path up after a general step on ``y`` (one member, no preview, this class's member step)."""
@@ -517,7 +526,7 @@ class MPC(LoopedController):
         self._solo_shape, self._solo_single = shape, len(shape) == 1
         if m.raw is not None:
             aux = m.raw.outputs[1]
-            self._solo_aux, self._solo_z = aux, m.raw.inputs[0]
+            self._solo_aux = aux
             self._solo_u = aux[:N_U] if self._solo_single else aux[:N_U].reshape(1, N_U)
         self._solo = m
 
@@ -650,12 +659,8 @@ class MPC(LoopedController):
             # functions, z and the tail; the same arithmetic as the lines below
             raw = m.raw
             if rc == 0:
-                aux = raw.outputs[1]
-                if math.isfinite(aux[5]) and (self._exact or aux[10] <= _CHECK_TOL):  # (else: as below)
-                    out = kern.out
-                    m.keep(raw.inputs[0].copy())
-                    m.plan_age = 0
-                    self.counters["ok"] += 1
+                if self._accept_compiled(m):  # (else: as below)
+                    aux, out = raw.outputs[1], kern.out
                     return MemberStep(aux[:N_U], "ok", False, int(out[1]), float(out[0]), float(aux[4]), False,
                                       aux[6:6 + N_U] > 0.5)
             elif rc == 3:
@@ -755,11 +760,9 @@ class MPC(LoopedController):
         if self.backend_name == "osqp":
             if getattr(be, "interface", None) != "c_api" or getattr(be, "_cand_call", None) is None:
                 return None
-            if self._W_var is None:
-                return self._stepper.bind(self._W, np.arange(self._W.shape[0]), m.v, m.buf, self._i_margin,
-                                          iy.start, ir.start, be, m.raw)
-            return self._stepper.bind(self._W_var, self._W_var_rows, m.v, m.buf, self._i_margin, iy.start, ir.start,
-                                      be, m.raw)
+            Wv, rows = (self._W, np.arange(self._W.shape[0])) if self._W_var is None else (self._W_var,
+                                                                                          self._W_var_rows)
+            return self._stepper.bind(Wv, rows, m.v, m.buf, self._i_margin, iy.start, ir.start, be, m.raw)
         ws = getattr(be, "c_workspace", None)
         if ws is None:
             return None

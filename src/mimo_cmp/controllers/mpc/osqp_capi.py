@@ -54,6 +54,7 @@ _SETTINGS_FIELDS = [
     ("adaptive_rho_tolerance", _d), ("max_iter", _i), ("eps_abs", _d), ("eps_rel", _d), ("eps_prim_inf", _d),
     ("eps_dual_inf", _d), ("scaled_termination", _i), ("check_termination", _i), ("check_dualgap", _i),
     ("time_limit", _d), ("delta", _d), ("polish_refine_iter", _i)]
+_SETTING_TYPES = dict(_SETTINGS_FIELDS)
 
 
 class _Settings(ctypes.Structure):
@@ -262,11 +263,10 @@ class Solver:
         vecs[2] = np.minimum(vecs[2], 1e30)
         st = layout()
         lib.osqp_set_default_settings(ctypes.byref(st))
-        names = {f[0] for f in _SETTINGS_FIELDS}
         for k, v in settings.items():
-            if k not in names:
+            if k not in _SETTING_TYPES:
                 raise ValueError(f"unknown OSQP setting {k!r}")
-            setattr(st, k, int(v) if dict(_SETTINGS_FIELDS)[k] is _i else float(v))
+            setattr(st, k, int(v) if _SETTING_TYPES[k] is _i else float(v))
         handle = _p()
         flag = lib.osqp_setup(ctypes.byref(handle), ctypes.byref(mats[0][0]), vecs[0].ctypes.data,
                               ctypes.byref(mats[1][0]), vecs[1].ctypes.data, vecs[2].ctypes.data, m, n,
